@@ -1,0 +1,116 @@
+"""The ``maglev`` command line.
+
+Exit codes: 0 ok, 1 unexpected error, 2 bad input (scenario, option, FMU interface),
+3 the run diverged (a magnet touched the rail or the state became non-finite).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+from orchestrator.results import EXIT_BAD_INPUT, EXIT_DIVERGED, EXIT_ERROR, EXIT_OK, RunResult, write_run_outputs
+from orchestrator.scenario import Scenario, ScenarioError, load_scenario
+
+DEFAULT_SCENARIO = Path("scenarios") / "fig7_kimm02_300kmh.toml"
+
+
+def _engines() -> dict[str, Callable[..., RunResult]]:
+    from orchestrator.monolithic import run_monolithic
+
+    engines: dict[str, Callable[..., RunResult]] = {
+        "monolithic": lambda sc, **kw: run_monolithic(sc, solver="rk4", **kw),
+        "monolithic-adaptive": lambda sc, **kw: run_monolithic(sc, solver="adaptive", **kw),
+    }
+    try:
+        from orchestrator.master import run_cosim
+    except ImportError:  # the co-simulation master is optional while it is being built
+        return engines
+    engines["cosim"] = lambda sc, **kw: run_cosim(sc, **kw)
+    return engines
+
+
+def _load(path: str, em: str | None) -> Scenario:
+    scenario = load_scenario(path)
+    if em is not None:
+        scenario = scenario.with_values(run={"em_model": em})
+    return scenario
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    engines = _engines()
+    engine = args.engine or ("cosim" if "cosim" in engines else "monolithic")
+    if engine not in engines:
+        raise ScenarioError(f"--engine {engine!r} is not available; choose one of {sorted(engines)}")
+    scenario = _load(args.scenario, args.em)
+    out = Path(args.out) if args.out else Path("results") / scenario.name
+    print(
+        f"maglev: {scenario.name} ({engine}, {scenario.em_model}): {scenario.values['run']['speed_kmh']:g} km/h, "
+        f"{scenario.run_length_m:g} m, {scenario.n_steps} steps of {scenario.time_step_s * 1e3:g} ms",
+        file=sys.stderr,
+    )
+    result = engines[engine](scenario, progress=False if args.quiet else None)
+    summary = write_run_outputs(result, out)
+    _print_summary(summary, out)
+    return EXIT_OK if result.status == "ok" else EXIT_DIVERGED
+
+
+def _print_summary(summary: dict, out: Path) -> None:
+    keys = [
+        ("status", "", 1),
+        ("airgap_min_mm", "mm", 1),
+        ("airgap_max_mm", "mm", 1),
+        ("carbody_acc_max", "m/s^2", 1),
+        ("bogie_acc_max", "m/s^2", 1),
+        ("current_max_a", "A", 1),
+        ("voltage_max_v", "V", 1),
+        ("deflection_max_mm", "mm", 1),
+        ("daf_deflection", "", 1),
+        ("wall_time_s", "s", 1),
+    ]
+    for key, unit, _ in keys:
+        value = summary.get(key)
+        text = f"{value:.4g}" if isinstance(value, float) else str(value)
+        print(f"  {key:18s} {text} {unit}")
+    if summary["status"] != "ok":
+        print(
+            f"  DIVERGED ({summary.get('diverged_reason')}) at t = {summary['diverged_at_s']:.4f} s, "
+            f"{summary['diverged_at_m']:.2f} m travelled, magnet {summary.get('diverged_magnet')}",
+        )
+    print(f"  results in {out}/ (summary.json, timeseries.csv, timeseries.png)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="maglev", description="EMS maglev vehicle / guideway co-simulation")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    run = sub.add_parser("run", help="run one scenario and write summary.json, timeseries.csv and timeseries.png")
+    run.add_argument("scenario", nargs="?", default=str(DEFAULT_SCENARIO), help="scenario TOML file")
+    run.add_argument("--engine", help="cosim (default when available), monolithic or monolithic-adaptive")
+    run.add_argument("--em", choices=["linear", "nonlinear"], help="override the scenario's magnet model")
+    run.add_argument("--out", help="output folder (default results/<scenario name>)")
+    run.add_argument("--quiet", action="store_true", help="no progress bar")
+    run.set_defaults(func=cmd_run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except ScenarioError as exc:
+        print(f"maglev: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("maglev: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # noqa: BLE001 - the command line must say what went wrong, not crash
+        print(f"maglev: unexpected error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return EXIT_ERROR
+
+
+if __name__ == "__main__":
+    sys.exit(main())
