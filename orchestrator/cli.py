@@ -8,28 +8,13 @@ from __future__ import annotations
 
 import argparse
 import sys
-from collections.abc import Callable
 from pathlib import Path
 
-from orchestrator.results import EXIT_BAD_INPUT, EXIT_DIVERGED, EXIT_ERROR, EXIT_OK, RunResult, write_run_outputs
+from orchestrator import engines
+from orchestrator.results import EXIT_BAD_INPUT, EXIT_DIVERGED, EXIT_ERROR, EXIT_OK, write_run_outputs
 from orchestrator.scenario import Scenario, ScenarioError, load_scenario
 
 DEFAULT_SCENARIO = Path("scenarios") / "fig7_kimm02_300kmh.toml"
-
-
-def _engines() -> dict[str, Callable[..., RunResult]]:
-    from orchestrator.monolithic import run_monolithic
-
-    engines: dict[str, Callable[..., RunResult]] = {
-        "monolithic": lambda sc, **kw: run_monolithic(sc, solver="rk4", **kw),
-        "monolithic-adaptive": lambda sc, **kw: run_monolithic(sc, solver="adaptive", **kw),
-    }
-    try:
-        from orchestrator.master import run_cosim
-    except ImportError:  # the co-simulation master is optional while it is being built
-        return engines
-    engines["cosim"] = lambda sc, **kw: run_cosim(sc, **kw)
-    return engines
 
 
 def _load(path: str, em: str | None) -> Scenario:
@@ -40,10 +25,9 @@ def _load(path: str, em: str | None) -> Scenario:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    engines = _engines()
-    engine = args.engine or ("cosim" if "cosim" in engines else "monolithic")
-    if engine not in engines:
-        raise ScenarioError(f"--engine {engine!r} is not available; choose one of {sorted(engines)}")
+    engine = args.engine or engines.default_engine()
+    if engine not in engines.available():
+        raise ScenarioError(f"--engine {engine!r} is not available; choose one of {sorted(engines.available())}")
     scenario = _load(args.scenario, args.em)
     out = Path(args.out) if args.out else Path("results") / scenario.name
     print(
@@ -51,7 +35,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"{scenario.run_length_m:g} m, {scenario.n_steps} steps of {scenario.time_step_s * 1e3:g} ms",
         file=sys.stderr,
     )
-    result = engines[engine](scenario, progress=False if args.quiet else None)
+    result = engines.run(scenario, engine, progress=False if args.quiet else None)
     summary = write_run_outputs(result, out)
     _print_summary(summary, out)
     return EXIT_OK if result.status == "ok" else EXIT_DIVERGED
