@@ -81,8 +81,8 @@ def _rk4(system: CoupledSystem, scenario: Scenario, progress: bool | None) -> tu
             k3 = system.rhs(t + 0.5 * h, y + 0.5 * h * k2)
             k4 = system.rhs(t + h, y + h * k3)
             y = y + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-            if step % 200 == 0:
-                bar.update(200 if step else 1)
+            if step % 100 == 99:
+                bar.update(100)
     return recorder, divergence
 
 
