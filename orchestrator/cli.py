@@ -77,6 +77,11 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--out", help="output folder (default results/<scenario name>)")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.set_defaults(func=cmd_run)
+
+    from orchestrator import report, sweep  # the parametric studies (issue 5)
+
+    sweep.add_sweep_parser(sub)
+    report.add_report_parsers(sub)
     return parser
 
 

@@ -167,6 +167,7 @@ def summarize(result: RunResult) -> dict[str, Any]:
         "sim_time_s": float(result.time[-1]) if len(result.time) else 0.0,
         "wall_time_s": result.wall_time_s,
     }
+    out.update(_comfort(result))
     crossed = _crossed_monitored_span(result)
     if crossed and not gp.rigid and out["deflection_max_mm"] is not None:
         static_defl, static_moment = gw.static_midspan_response(vp.matrices.magnet_x_m, vp.static_magnet_force_n, gp)
@@ -186,6 +187,15 @@ def summarize(result: RunResult) -> dict[str, Any]:
         )
     out.update(result.extra)
     return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in out.items()}
+
+
+def _comfort(result: RunResult) -> dict[str, float | None]:
+    """Sperling Wz and ISO 2631-1 Wk-weighted RMS [m/s^2] of the car body vertical acceleration."""
+    from orchestrator.comfort import ride_comfort
+
+    if len(result.time) < 4:
+        return {"sperling_wz": None, "iso2631_wrms_m_s2": None}
+    return ride_comfort(result.channels["carbody_acc"], 1.0 / float(np.median(np.diff(result.time))))
 
 
 def _crossed_monitored_span(result: RunResult) -> bool:
