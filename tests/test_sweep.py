@@ -209,3 +209,22 @@ def test_stability_bisection_brackets_the_first_divergence() -> None:
     assert row["diverged_at_m"] == 12.0
     stable = first_divergence(case, run=lambda spec: {"status": "ok"})
     assert stable["result"] == "stable" and stable["last_stable"] == 700
+
+
+def test_report_from_small_sweeps(tmp_path: Path) -> None:
+    from orchestrator.report import write_report
+
+    sweeps = tmp_path / "sweeps"
+    fig7 = small_sweep({"run.em_model": ["linear", "nonlinear"]}, keep_timeseries=True)
+    fig9 = small_sweep(
+        {"guideway.deflection_ratio": [2000, 3000], "run.em_model": ["linear", "nonlinear"], "run.speed_kmh": [200, 300]}
+    )
+    for name, data in (("fig7", fig7), ("fig9", fig9)):
+        run_sweep(load(data, tmp_path, name), sweeps / name, ENGINE, executor=SerialExecutor(), progress=False)
+    report = write_report(sweeps, tmp_path / "report")
+    text = report.read_text()
+    assert (tmp_path / "report" / "fig7.png").stat().st_size > 10_000
+    assert (tmp_path / "report" / "fig9.png").stat().st_size > 10_000
+    assert "nonlinear / linear peak voltage =" in text
+    assert "ratio-3000 peak below ratio-2000 peak" in text
+    assert "no data" in text  # Figs. 10/11 and the stability study were not run
