@@ -82,6 +82,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     sweep.add_sweep_parser(sub)
     report.add_report_parsers(sub)
+
+    from fmus.build import add_build_parser  # the FMUs (issue 3)
+
+    add_build_parser(sub)
     return parser
 
 

@@ -200,6 +200,25 @@ def magnet_force(di_circuit: np.ndarray, dz_magnet: np.ndarray, p: VehicleParams
     return f0 + p.current_stiffness_n_a * di - p.gap_stiffness_n_m * dz_magnet
 
 
+def magnet_force_rate(
+    di_circuit: np.ndarray, didt_circuit: np.ndarray, dz_magnet: np.ndarray, dzdot_magnet: np.ndarray, p: VehicleParams
+) -> np.ndarray:
+    """Time rate of each of the 16 magnet forces [N/s]: the chain rule of :func:`magnet_force`.
+
+    ``didt_circuit``: rate of the 8 circuit currents [A/s]; ``dzdot_magnet``: total rate of
+    each magnet's gap deviation [m/s]. Nonlinear: ``2 F (a'/(1+a) - b'/(1+b))``; linear:
+    ``k_i di' - k_z dz'``. A co-simulation master uses it to extrapolate the forces.
+    """
+    di = di_circuit[p.matrices.magnet_circuit]
+    didt = didt_circuit[p.matrices.magnet_circuit]
+    if p.nonlinear:
+        one_a = 1.0 + di / p.nominal_current_a
+        one_b = 1.0 + dz_magnet / p.nominal_gap_m
+        force = magnet_force(di_circuit, dz_magnet, p)
+        return 2.0 * force * (didt / (p.nominal_current_a * one_a) - dzdot_magnet / (p.nominal_gap_m * one_b))
+    return p.current_stiffness_n_a * didt - p.gap_stiffness_n_m * dzdot_magnet
+
+
 def current_rate(di: np.ndarray, gap: np.ndarray, gap_rate: np.ndarray, dv: np.ndarray, p: VehicleParams) -> np.ndarray:
     """Time derivative of the 8 circuit current deviations [A/s] (Eq. 6 / 8, 11).
 

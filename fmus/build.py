@@ -1,0 +1,317 @@
+"""Build the vehicle, guideway and controller FMUs (FMI 2.0 co-simulation, pythonfmu).
+
+Each FMU ships its wrapper script, its model module (and, for the guideway, the profile
+CSV) in ``resources/``, so it runs on any machine with Python, numpy and scipy, without
+this project installed. After pythonfmu has written the FMU, :func:`finish_model_description`
+adds what pythonfmu leaves out: units, a default experiment, and the true ModelStructure
+(output dependencies and InitialUnknowns), so that a master knows which outputs have
+direct feedthrough.
+
+Use ``maglev build [--out DIR]`` or ``python -m fmus.build [--out DIR]``, or from Python
+:func:`ensure_fmus`, which builds (in a subprocess) only when an FMU is missing or older
+than its sources.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+from xml.etree import ElementTree as ET
+
+HERE = Path(__file__).resolve().parent
+PROJECT_ROOT = HERE.parent
+BUILD_TIMEOUT_S = 600.0
+
+
+@dataclass(frozen=True)
+class FmuSpec:
+    """One FMU: its name, wrapper script, model module and data folders (``resources/``)."""
+
+    name: str  # FMU file stem, e.g. "maglev_vehicle"
+    script: Path
+    model: Path
+    data: tuple[tuple[Path, str], ...] = ()  # (file, folder inside resources)
+
+    @property
+    def sources(self) -> list[Path]:
+        return [self.script, self.model, Path(__file__).resolve(), *(f for f, _ in self.data)]
+
+
+SPECS: dict[str, FmuSpec] = {
+    "vehicle": FmuSpec("maglev_vehicle", HERE / "vehicle/maglev_vehicle_fmu.py", HERE / "vehicle/maglev_vehicle_model.py"),
+    "guideway": FmuSpec(
+        "maglev_guideway",
+        HERE / "guideway/maglev_guideway_fmu.py",
+        HERE / "guideway/maglev_guideway_model.py",
+        ((HERE / "guideway/profiles/kimm02_synthetic.csv", "profiles"),),
+    ),
+    "controller": FmuSpec(
+        "maglev_controller", HERE / "controller/maglev_controller_fmu.py", HERE / "controller/maglev_controller_model.py"
+    ),
+}
+
+# FMI 2.0 unit definitions: name -> exponents of the SI base units.
+UNITS: dict[str, dict[str, int]] = {
+    "m": {"m": 1},
+    "m/s": {"m": 1, "s": -1},
+    "m/s2": {"m": 1, "s": -2},
+    "m/s3": {"m": 1, "s": -3},
+    "m2": {"m": 2},
+    "rad/s2": {"rad": 1, "s": -2},
+    "s": {"s": 1},
+    "Hz": {"s": -1},
+    "kg": {"kg": 1},
+    "kg/m": {"kg": 1, "m": -1},
+    "kg.m2": {"kg": 1, "m": 2},
+    "N": {"kg": 1, "m": 1, "s": -2},
+    "N/s": {"kg": 1, "m": 1, "s": -3},
+    "N/m": {"kg": 1, "s": -2},
+    "N.s/m": {"kg": 1, "s": -1},
+    "N.m": {"kg": 1, "m": 2, "s": -2},
+    "A": {"A": 1},
+    "V": {"kg": 1, "m": 2, "s": -3, "A": -1},
+    "Ohm": {"kg": 1, "m": 2, "s": -3, "A": -2},
+}
+
+
+def default_out_dir() -> Path:
+    """Where FMUs go by default: ``$MAGLEV_FMU_DIR``, else ``build/fmus`` of a source checkout,
+    else a per-user cache (an installed package must not write into site-packages)."""
+    if os.environ.get("MAGLEV_FMU_DIR"):
+        return Path(os.environ["MAGLEV_FMU_DIR"])
+    if (PROJECT_ROOT / "pyproject.toml").is_file():
+        return PROJECT_ROOT / "build" / "fmus"
+    return Path.home() / ".cache" / "maglev-cosim" / "fmus"
+
+
+def fmu_paths(out_dir: Path | None = None) -> dict[str, Path]:
+    """``{"vehicle": .../maglev_vehicle.fmu, ...}`` (the files need not exist)."""
+    out = Path(out_dir) if out_dir is not None else default_out_dir()
+    return {key: out / f"{spec.name}.fmu" for key, spec in SPECS.items()}
+
+
+def is_stale(fmu: Path, spec: FmuSpec) -> bool:
+    """True if the FMU is missing or older than any of its sources."""
+    if not fmu.is_file():
+        return True
+    built = fmu.stat().st_mtime
+    return any(src.stat().st_mtime > built for src in spec.sources)
+
+
+# --- model description post-processing ----------------------------------------------------
+def _indices(root: ET.Element) -> dict[str, int]:
+    """Variable name -> 1-based index in ModelVariables (what ModelStructure refers to)."""
+    return {sv.get("name"): i + 1 for i, sv in enumerate(root.find("ModelVariables"))}
+
+
+def _insert_after(root: ET.Element, new: ET.Element, after: tuple[str, ...]) -> None:
+    """Insert ``new`` after the last child whose tag is in ``after`` (FMI 2.0 element order)."""
+    children = list(root)
+    pos = max((i + 1 for i, c in enumerate(children) if c.tag in after), default=0)
+    root.insert(pos, new)
+
+
+def _unit_definitions(units: set[str]) -> ET.Element:
+    node = ET.Element("UnitDefinitions")
+    for name in sorted(units):
+        unit = ET.SubElement(node, "Unit", name=name)
+        ET.SubElement(unit, "BaseUnit", {k: str(v) for k, v in UNITS[name].items()})
+    return node
+
+
+def finish_model_description(xml: bytes, units: dict[str, str], dependencies: dict[str, list[str]]) -> bytes:
+    """Add units, a default experiment and the true ModelStructure to pythonfmu's XML.
+
+    ``dependencies`` maps every output to the inputs it depends on directly. In
+    initialisation mode an output may also depend on every parameter (initial="exact"),
+    so InitialUnknowns list those too.
+    """
+    root = ET.fromstring(xml)
+    index = _indices(root)
+    missing = set(units.values()) - set(UNITS)
+    if missing:
+        raise ValueError(f"units {sorted(missing)} have no definition in fmus/build.py UNITS")
+    for sv in root.find("ModelVariables"):
+        unit = units.get(sv.get("name"))
+        if unit:
+            sv[0].set("unit", unit)
+    _insert_after(root, _unit_definitions(set(units.values())), ("CoSimulation", "ModelExchange"))
+    if root.find("DefaultExperiment") is None:
+        experiment = ET.Element("DefaultExperiment", startTime="0", stepSize="0.001")
+        _insert_after(root, experiment, ("CoSimulation", "UnitDefinitions", "TypeDefinitions", "LogCategories"))
+
+    variables = list(root.find("ModelVariables"))
+    outputs = [sv.get("name") for sv in variables if sv.get("causality") == "output"]
+    if set(outputs) != set(dependencies):
+        raise ValueError(f"dependencies do not match the outputs: {sorted(set(outputs) ^ set(dependencies))}")
+    inputs = {sv.get("name") for sv in variables if sv.get("causality") == "input"}
+    parameters = [index[sv.get("name")] for sv in variables if sv.get("causality") == "parameter"]
+
+    structure = root.find("ModelStructure")
+    structure.clear()
+    out_node = ET.SubElement(structure, "Outputs")
+    init_node = ET.SubElement(structure, "InitialUnknowns")
+    for name in outputs:  # already in index order
+        deps = sorted(index[d] for d in dependencies[name])
+        if not set(dependencies[name]) <= inputs:
+            raise ValueError(f"output {name} depends on non-inputs {set(dependencies[name]) - inputs}")
+        ET.SubElement(out_node, "Unknown", index=str(index[name]), dependencies=" ".join(map(str, deps)))
+        init_deps = sorted(set(deps) | set(parameters))
+        ET.SubElement(init_node, "Unknown", index=str(index[name]), dependencies=" ".join(map(str, init_deps)))
+    ET.indent(root, space="  ")
+    return ET.tostring(root, encoding="UTF-8", xml_declaration=True)
+
+
+def _rewrite_model_description(fmu: Path, transform: Any) -> None:
+    """Replace modelDescription.xml inside ``fmu`` by ``transform(old_xml)``."""
+    tmp = fmu.with_suffix(".tmp")
+    with zipfile.ZipFile(fmu) as src, zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as dst:
+        for item in src.infolist():
+            data = src.read(item.filename)
+            if item.filename == "modelDescription.xml":
+                data = transform(data)
+            dst.writestr(item.filename, data)
+    os.replace(tmp, fmu)
+
+
+# --- building ---------------------------------------------------------------------------------
+def _interface_of(spec: FmuSpec, staging: Path) -> tuple[dict[str, str], dict[str, list[str]]]:
+    """Units and output dependencies declared by the wrapper class (imported from staging)."""
+    module = importlib.import_module(spec.script.stem)
+    from pythonfmu import Fmi2Slave
+
+    cls = next(
+        obj for obj in vars(module).values() if isinstance(obj, type) and issubclass(obj, Fmi2Slave) and obj is not Fmi2Slave
+    )
+    instance = cls(instance_name="build", resources=str(staging))
+    return instance.units, instance.output_dependencies()
+
+
+def build_fmu(key: str, out_dir: Path) -> Path:
+    """Build one FMU (``key`` in SPECS) into ``out_dir``; returns its path.
+
+    Written to a temporary name and renamed, so a concurrent reader never sees half a file.
+    """
+    spec = SPECS[key]
+    out_dir.mkdir(parents=True, exist_ok=True)
+    target = out_dir / f"{spec.name}.fmu"
+    saved_path, loaded = list(sys.path), set(sys.modules)
+    try:
+        _build_into(spec, target)
+    finally:
+        # pythonfmu imports the script (and so the model) as top-level modules from the
+        # staging folder: forget them, so that FMUs loaded later in this process import
+        # their own copies from their resources (pythonfmu issue 228).
+        sys.path[:] = saved_path
+        for name in {spec.script.stem, spec.model.stem} - loaded:
+            sys.modules.pop(name, None)
+    return target
+
+
+def _build_into(spec: FmuSpec, target: Path) -> None:
+    from pythonfmu.builder import FmuBuilder
+
+    with tempfile.TemporaryDirectory(prefix=f"{spec.name}_") as tmp:
+        staging = Path(tmp) / "src"
+        staging.mkdir()
+        shutil.copy2(spec.script, staging)
+        shutil.copy2(spec.model, staging)
+        project_files = [staging / spec.model.name]
+        for file, folder in spec.data:
+            (staging / folder).mkdir(exist_ok=True)
+            shutil.copy2(file, staging / folder)
+            if staging / folder not in project_files:
+                project_files.append(staging / folder)
+        built = Path(tmp) / f"{spec.name}.fmu"
+        FmuBuilder.build_FMU(
+            staging / spec.script.name,
+            dest=built,
+            project_files=project_files,
+            canGetAndSetFMUstate=True,
+            canSerializeFMUstate=True,
+        )
+        units, deps = _interface_of(spec, staging)
+        _rewrite_model_description(built, lambda xml: finish_model_description(xml, units, deps))
+        partial = target.with_name(f".{target.name}.{os.getpid()}.part")
+        shutil.copy2(built, partial)
+        os.replace(partial, target)
+
+
+def build_all(out_dir: Path | None = None, keys: list[str] | None = None) -> dict[str, Path]:
+    """Build the FMUs (all by default) in this process; returns ``{key: path}``."""
+    out = Path(out_dir) if out_dir is not None else default_out_dir()
+    return {key: build_fmu(key, out) for key in (keys or list(SPECS))}
+
+
+def ensure_fmus(out_dir: Path | str | None = None) -> dict[str, Path]:
+    """Paths of the three FMUs, building those that are missing or older than their sources.
+
+    The build runs in a subprocess: building imports the wrapper scripts, and a process
+    that later loads the FMUs must import them from the FMUs' own resources, not find
+    the repository copies already in ``sys.modules``. Returns
+    ``{"vehicle": Path, "guideway": Path, "controller": Path}``.
+    """
+    paths = fmu_paths(Path(out_dir) if out_dir is not None else None)
+    stale = [key for key, path in paths.items() if is_stale(path, SPECS[key])]
+    if stale:
+        out = paths[stale[0]].parent
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(PROJECT_ROOT), env.get("PYTHONPATH")]))
+        cmd = [sys.executable, "-m", "fmus.build", "--out", str(out), "--only", *stale]
+        proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=BUILD_TIMEOUT_S)
+        if proc.returncode != 0:
+            raise RuntimeError(f"building FMUs {stale} failed (exit {proc.returncode}):\n{proc.stderr.strip()}")
+    return paths
+
+
+def validate(paths: dict[str, Path]) -> dict[str, list[str]]:
+    """fmpy's validation problems of each FMU (empty lists when all pass)."""
+    from fmpy.validation import validate_fmu
+
+    return {key: validate_fmu(str(path)) for key, path in paths.items()}
+
+
+def _add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", help=f"output folder (default {default_out_dir()})")
+    parser.add_argument("--only", nargs="+", choices=list(SPECS), help="build only these FMUs")
+
+
+def cmd_build(args: argparse.Namespace) -> int:
+    """Build, then validate with fmpy; exit 1 if any FMU has a validation problem."""
+    paths = build_all(Path(args.out) if args.out else None, args.only)
+    status = 0
+    for key, problems in validate(paths).items():
+        print(f"{key:10s} {paths[key]}  {'valid' if not problems else 'INVALID'}")
+        for problem in problems:
+            print(f"  {problem}", file=sys.stderr)
+            status = 1
+    return status
+
+
+def add_build_parser(sub: Any) -> None:
+    """Register ``maglev build`` on the command line's subparsers."""
+    parser = sub.add_parser("build", help="build the vehicle, guideway and controller FMUs (FMI 2.0 co-simulation)")
+    _add_arguments(parser)
+    parser.set_defaults(func=cmd_build)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m fmus.build", description=__doc__.splitlines()[0])
+    _add_arguments(parser)
+    args = parser.parse_args(argv)
+    for key, path in build_all(Path(args.out) if args.out else None, args.only).items():
+        print(f"{key}: {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

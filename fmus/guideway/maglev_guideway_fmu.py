@@ -1,0 +1,346 @@
+"""FMI 2.0 co-simulation wrapper of the guideway girders (built with pythonfmu).
+
+A thin shell over ``maglev_guideway_model``: the modal equations, the surface and the
+irregularity all live there. The guideway knows where the 16 loads and 8 sensors are from
+its parameters (constant speed ``speed``, car-centre start ``x_car0`` and the offsets of
+the points from the car centre), so none of its outputs depends directly on an input:
+a master can exchange all values at once. Variables are documented in docs/interface.md.
+
+The model module is imported from this file's own folder (``resources/`` inside the FMU),
+under a module name that no other maglev FMU uses (pythonfmu issue 228).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pythonfmu import Boolean, Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real, String
+from pythonfmu.enums import Fmi2Status
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import maglev_guideway_model as model  # noqa: E402 - must follow the sys.path entry above
+
+N_LOADS = 16  # magnets of the vehicle
+N_POINTS = 8  # gap sensors of the vehicle
+DEFAULT_SPEED_M_S = 300.0 / 3.6
+# Default geometry of the vehicle (MODEL.md): bogie centres a_j plus magnet offsets e_k and
+# sensor offsets s_s. The master sets these from the vehicle it couples; tests check that
+# the defaults agree with maglev_vehicle_model.
+_BOGIES = (-3.75, -1.25, 1.25, 3.75)
+DEFAULT_MAGNET_REL_M = tuple(a + e for a in _BOGIES for e in (-0.9375, -0.3125, 0.3125, 0.9375))
+DEFAULT_SENSOR_REL_M = tuple(a + s for a in _BOGIES for s in (-0.625, 0.625))
+DEFAULT_X_CAR0_M = -3.0 - max(DEFAULT_MAGNET_REL_M)  # front magnet 3 m before the first span
+NAMED_PROFILES = {**model.ROUGHNESS_SCALES, "NONE": 0.0}
+
+
+def substeps(step_s: float, max_substep_s: float) -> int:
+    """Number of equal RK4 sub-steps so that none is longer than ``max_substep_s``."""
+    return max(1, math.ceil(step_s / max_substep_s - 1e-9))
+
+
+class MaglevGuideway(Fmi2Slave):
+    """Line of simply supported girders with surface irregularity, loaded by 16 moving magnets."""
+
+    author = "maglev-cosim"
+    description = "Simply supported guideway spans (modal superposition) with surface irregularity (MODEL.md)"
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        self.units: dict[str, str] = {}  # variable name -> unit, added to the XML by fmus/build.py
+        d = model.GuidewayParams()
+        self._par: dict[str, Any] = {
+            "span_length": d.span_length_m,
+            "n_spans": d.n_spans,
+            "n_modes": d.n_modes,
+            "mass_per_length": d.mass_per_length_kg_m,
+            "first_frequency": d.first_frequency_hz,
+            "deflection_ratio": 0,
+            "damping_ratio": d.damping_ratio,
+            "rigid": d.rigid,
+            "monitor_span": d.monitor_span + 1,
+            "profile": "KIMM02",
+            "profile_scale": 1.0,
+            "fade_in_length": 10.0,
+            "speed": DEFAULT_SPEED_M_S,
+            "x_car0": DEFAULT_X_CAR0_M,
+            "max_substep": 1e-3,
+        }
+        self._par.update({f"x_magnet_rel[{i + 1}]": x for i, x in enumerate(DEFAULT_MAGNET_REL_M)})
+        self._par.update({f"x_sensor_rel[{i + 1}]": x for i, x in enumerate(DEFAULT_SENSOR_REL_M)})
+        self._setup: GuidewaySetup | None = None
+        self._force = np.zeros(N_LOADS)
+        self._force_rate = np.zeros(N_LOADS)
+        self._q = np.zeros((0, 0))
+        self._qd = np.zeros((0, 0))
+        self._t0 = 0.0
+        self._t = 0.0
+        self._out: dict[str, np.ndarray] | None = None
+        self._register()
+
+    # --- variable registration --------------------------------------------------------
+    def _add(self, var: Any, unit: str) -> None:
+        self.register_variable(var, nested=False)
+        if unit:
+            self.units[var.name] = unit
+
+    def _add_parameter(self, name: str, unit: str, description: str, kind: type = Real) -> None:
+        def set_par(value: Any, key: str = name) -> None:
+            self._par[key] = value
+            self._setup, self._out = None, None  # derived data must be rebuilt
+
+        var = kind(
+            name,
+            causality=Fmi2Causality.parameter,
+            variability=Fmi2Variability.fixed,
+            description=description,
+            getter=lambda key=name: self._par[key],
+            setter=set_par,
+        )
+        self._add(var, unit)
+
+    def _register(self) -> None:
+        P = self._add_parameter
+        P("span_length", "m", "length L of one simply supported span")
+        P("n_spans", "", "number of spans; span 1 starts at x = 0", Integer)
+        P("n_modes", "", "number of bending modes per span", Integer)
+        P("mass_per_length", "kg/m", "girder mass per length m (used when deflection_ratio = 0)")
+        P("first_frequency", "Hz", "first bending frequency f1 (used when deflection_ratio = 0); EI = m (2 f1 L^2/pi)^2")
+        P("deflection_ratio", "", "0, or a span/deflection ratio of Table 4 (500..4000) that sets m and f1", Integer)
+        P("damping_ratio", "", "modal damping ratio xi of every mode")
+        P("rigid", "", "true: no girder dynamics, the surface is the irregularity alone", Boolean)
+        P("monitor_span", "", "span (1..n_spans) whose midspan deflection and moment are output", Integer)
+        P("profile", "", "irregularity: KIMM01, KIMM02, KIMM03, none, or a CSV file (x_m, z_r_mm)", String)
+        P("profile_scale", "", "amplitude factor on the irregularity (times the KIMM factor)")
+        P("fade_in_length", "m", "half-cosine fade-in of the irregularity after x = 0")
+        P("speed", "m/s", "constant vehicle speed V")
+        P("x_car0", "m", "track position of the car centre at the start time")
+        for i in range(N_LOADS):
+            P(f"x_magnet_rel[{i + 1}]", "m", f"position of magnet {i + 1} ahead of the car centre")
+        for i in range(N_POINTS):
+            P(f"x_sensor_rel[{i + 1}]", "m", f"position of sensor {i + 1} ahead of the car centre")
+        P("max_substep", "s", "longest RK4 sub-step inside one doStep")
+
+        for name, arr, text, unit in (
+            ("force", "_force", "magnet force on the rail, down +, total incl. F_m0", "N"),
+            ("force_rate", "_force_rate", "time rate of force, to extrapolate it inside a step (0: hold)", "N/s"),
+        ):
+            for i in range(N_LOADS):
+
+                def set_in(value: float, arr: str = arr, i: int = i) -> None:
+                    getattr(self, arr)[i] = value
+
+                var = Real(
+                    f"{name}[{i + 1}]",
+                    causality=Fmi2Causality.input,
+                    description=f"{text} ({i + 1})",
+                    getter=lambda arr=arr, i=i: float(getattr(self, arr)[i]),
+                    setter=set_in,
+                )
+                self._add(var, unit)
+
+        outputs = [
+            ("w_magnet", N_LOADS, "m", "surface displacement (girder deflection + irregularity) under the magnet, down +"),
+            ("wdot_magnet", N_LOADS, "m/s", "rate of w_magnet seen by the moving magnet"),
+            ("w_sensor", N_POINTS, "m", "surface displacement under the sensor, down +"),
+            ("wdot_sensor", N_POINTS, "m/s", "rate of w_sensor seen by the moving sensor"),
+            ("x_magnet", N_LOADS, "m", "track position where the guideway applies magnet load"),
+            ("x_sensor", N_POINTS, "m", "track position where the guideway reports the sensor surface"),
+        ]
+        for key, n, unit, text in outputs:
+            for i in range(n):
+                self._add_output(f"{key}[{i + 1}]", key, i, unit, f"{text} ({i + 1})")
+        self._add_output("deflection_mid", "deflection_mid", None, "m", "girder deflection at midspan of monitor_span, down +")
+        self._add_output("moment_mid", "moment_mid", None, "N.m", "bending moment at midspan of monitor_span (sagging +)")
+
+    def _add_output(self, name: str, key: str, index: int | None, unit: str, text: str) -> None:
+        def get() -> float:
+            value = self._outputs()[key]
+            return float(value if index is None else value[index])
+
+        self._add(Real(name, causality=Fmi2Causality.output, description=text, getter=get), unit)
+
+    # --- model evaluation ---------------------------------------------------------------
+    def setup(self) -> GuidewaySetup:
+        """Parameters, irregularity and geometry (raises ValueError if impossible)."""
+        if self._setup is None:
+            self._setup = build_setup(self._par, self._profile_dir())
+            if self._q.shape != self._setup.params.state_shape:
+                self._q = np.zeros(self._setup.params.state_shape)
+                self._qd = np.zeros(self._setup.params.state_shape)
+        return self._setup
+
+    def _profile_dir(self) -> Path:
+        # Read the shipped profile from this instance's resources: a module imported by an
+        # earlier instance may point at an extraction folder that no longer exists.
+        if self.resources and (Path(self.resources) / "profiles" / model.KIMM02_FILE).is_file():
+            return Path(self.resources) / "profiles"
+        return model.PROFILE_DIR
+
+    def _outputs(self) -> dict[str, np.ndarray]:
+        if self._out is None:
+            s = self.setup()
+            self._out = guideway_outputs(self._q, self._qd, s.car_position(self._t - self._t0), s)
+        return self._out
+
+    # --- FMI functions ----------------------------------------------------------------------
+    def setup_experiment(self, start_time: float, stop_time: float | None = None, tolerance: float | None = None) -> None:
+        self._t0 = self._t = float(start_time)
+
+    def exit_initialization_mode(self) -> None:
+        try:
+            self.setup()
+        except (ValueError, OSError) as exc:
+            for text in str(exc).split("; "):
+                self.log(f"{self.instance_name}: bad parameter: {text}", Fmi2Status.error)
+            # pythonfmu turns any exception into fmi2Fatal; the log lines above say why.
+            raise ValueError(str(exc)) from None
+        self._out = None
+
+    def do_step(self, current_time: float, step_size: float) -> bool:
+        s = self.setup()
+        n = substeps(step_size, s.max_substep_s)
+        x0 = s.car_position(current_time - self._t0) + s.magnet_rel_m
+        q, qd = model.advance(self._q, self._qd, x0, s.speed_m_s, self._force, self._force_rate, step_size, s.params, n)
+        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(qd))):
+            self.log(f"t = {current_time + step_size:.6f} s: girder state became non-finite; step rejected", Fmi2Status.error)
+            return False
+        self._q, self._qd, self._t, self._out = q, qd, current_time + step_size, None
+        return True
+
+    # --- FMU state (rollback and serialisation) ---------------------------------------------
+    def _get_fmu_state(self) -> dict[str, Any]:
+        """A JSON-ready snapshot: floats survive json exactly (repr round-trips)."""
+        return {
+            "q": self._q.tolist(),
+            "qd": self._qd.tolist(),
+            "shape": list(self._q.shape),
+            "t": self._t,
+            "t0": self._t0,
+            "par": dict(self._par),
+            "force": self._force.tolist(),
+            "force_rate": self._force_rate.tolist(),
+        }
+
+    def _set_fmu_state(self, state: dict[str, Any]) -> None:
+        shape = tuple(state["shape"])
+        self._par = dict(state["par"])
+        self._setup, self._out = None, None
+        self._q = np.array(state["q"], dtype=float).reshape(shape)
+        self._qd = np.array(state["qd"], dtype=float).reshape(shape)
+        self._t, self._t0 = float(state["t"]), float(state["t0"])
+        self._force = np.array(state["force"], dtype=float)
+        self._force_rate = np.array(state["force_rate"], dtype=float)
+
+    @staticmethod
+    def _fmu_state_to_bytes(state: dict[str, Any]) -> bytes:
+        return json.dumps(state).encode("utf-8")
+
+    @staticmethod
+    def _fmu_state_from_bytes(data: bytes) -> dict[str, Any]:
+        return json.loads(data.decode("utf-8"))
+
+    # --- interface metadata used by fmus/build.py -------------------------------------------
+    def output_dependencies(self) -> dict[str, list[str]]:
+        """No output depends directly on an input: the surface is a function of the girder
+        state (its rate needs qd, not qdd), and the load positions are parameters."""
+        return {v.name: [] for v in self.vars.values() if v.causality == Fmi2Causality.output}
+
+
+class GuidewaySetup:
+    """Everything derived from the parameters once per initialisation."""
+
+    def __init__(self, par: dict[str, Any], params: model.GuidewayParams, irregularity: model.Irregularity) -> None:
+        self.params = params
+        self.irregularity = irregularity
+        self.speed_m_s = float(par["speed"])
+        self.x_car0_m = float(par["x_car0"])
+        self.max_substep_s = float(par["max_substep"])
+        self.magnet_rel_m = np.array([par[f"x_magnet_rel[{i + 1}]"] for i in range(N_LOADS)], dtype=float)
+        self.sensor_rel_m = np.array([par[f"x_sensor_rel[{i + 1}]"] for i in range(N_POINTS)], dtype=float)
+
+    def car_position(self, elapsed_s: float) -> float:
+        """Car-centre track position [m] after ``elapsed_s`` from the start time."""
+        return self.x_car0_m + self.speed_m_s * elapsed_s
+
+
+def build_params(par: dict[str, Any]) -> model.GuidewayParams:
+    """GuidewayParams from the FMI parameters (raises ValueError naming the problem)."""
+    common = dict(
+        span_length_m=float(par["span_length"]),
+        n_spans=int(par["n_spans"]),
+        n_modes=int(par["n_modes"]),
+        damping_ratio=float(par["damping_ratio"]),
+        rigid=bool(par["rigid"]),
+        monitor_span=int(par["monitor_span"]) - 1,  # FMI numbering is 1-based
+    )
+    ratio = int(par["deflection_ratio"])
+    if ratio:
+        return model.GuidewayParams.from_deflection_ratio(ratio, **common)
+    return model.GuidewayParams(
+        mass_per_length_kg_m=float(par["mass_per_length"]), first_frequency_hz=float(par["first_frequency"]), **common
+    )
+
+
+def build_irregularity(par: dict[str, Any], profile_dir: Path) -> model.Irregularity:
+    """The irregularity named by ``profile`` (KIMM01/02/03/none) or read from a CSV file."""
+    name = str(par["profile"]).strip()
+    scale = float(par["profile_scale"])
+    fade = float(par["fade_in_length"])
+    if not (math.isfinite(scale) and scale >= 0):
+        raise ValueError(f"profile_scale = {scale!r} must be a finite number >= 0")
+    if not (math.isfinite(fade) and fade >= 0):
+        raise ValueError(f"fade_in_length = {fade!r} must be a finite number >= 0 m")
+    if name.upper() == "NONE":
+        return model.Irregularity.none()
+    if name.upper() in NAMED_PROFILES:
+        x, z = model.read_profile_csv(profile_dir / model.KIMM02_FILE)
+        return model.Irregularity(x, z, scale=NAMED_PROFILES[name.upper()] * scale, fade_in_m=fade)
+    if not name.lower().endswith(".csv"):
+        raise ValueError(f"profile = {name!r} must be one of {sorted(NAMED_PROFILES)} or a .csv file")
+    x, z = model.read_profile_csv(name)
+    return model.Irregularity(x, z, scale=scale, fade_in_m=fade)
+
+
+def build_setup(par: dict[str, Any], profile_dir: Path) -> GuidewaySetup:
+    """Check every parameter and derive the setup (raises ValueError listing all problems)."""
+    problems = []
+    params = irregularity = None
+    try:
+        params = build_params(par)
+    except ValueError as exc:
+        problems.append(str(exc))
+    try:
+        irregularity = build_irregularity(par, profile_dir)
+    except ValueError as exc:
+        problems.append(str(exc))
+    for key, lower in (("speed", 0.0), ("max_substep", None)):
+        value = float(par[key])
+        if not (math.isfinite(value) and (value > 0 if lower is None else value >= lower)):
+            problems.append(f"{key} = {value!r} must be a finite number {'> 0' if lower is None else '>= 0'}")
+    rel = [float(par[k]) for k in par if k.startswith(("x_magnet_rel", "x_sensor_rel"))] + [float(par["x_car0"])]
+    if not all(math.isfinite(v) for v in rel):
+        problems.append("x_car0, x_magnet_rel and x_sensor_rel must be finite")
+    if problems:
+        raise ValueError("; ".join(problems))
+    return GuidewaySetup(par, params, irregularity)  # type: ignore[arg-type]
+
+
+def guideway_outputs(q: np.ndarray, qd: np.ndarray, x_car_m: float, s: GuidewaySetup) -> dict[str, np.ndarray]:
+    """Every FMU output from the modal state at car-centre position ``x_car_m`` [m]."""
+    x = x_car_m + np.concatenate((s.magnet_rel_m, s.sensor_rel_m))
+    surf = model.surface(model.modal_points(x, s.params), x, q, qd, s.speed_m_s, s.irregularity)
+    return {
+        "w_magnet": surf.w[:N_LOADS],
+        "wdot_magnet": surf.wdot[:N_LOADS],
+        "w_sensor": surf.w[N_LOADS:],
+        "wdot_sensor": surf.wdot[N_LOADS:],
+        "x_magnet": x[:N_LOADS],
+        "x_sensor": x[N_LOADS:],
+        "deflection_mid": np.float64(model.midspan_deflection(q, s.params)),
+        "moment_mid": np.float64(model.midspan_moment(q, s.params)),
+    }

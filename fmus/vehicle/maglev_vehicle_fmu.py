@@ -1,0 +1,347 @@
+"""FMI 2.0 co-simulation wrapper of the 10-DOF EMS maglev vehicle (built with pythonfmu).
+
+A thin shell over ``maglev_vehicle_model``: every equation lives there; this file only
+maps FMI variables onto the model's arrays (names are 1-based, ``force[1]`` is magnet 1,
+the rearmost) and keeps the state between communication points. The variables, units and
+signs are documented in ``docs/interface.md``.
+
+Inside the FMU this script sits in ``resources/`` next to a copy of the model module; in
+the repository it sits next to the model module itself. Either way the model is imported
+from this file's own folder, under a module name that no other maglev FMU uses (two FMUs
+whose modules share a name cannot be loaded in one process: pythonfmu issue 228).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real, String
+from pythonfmu.enums import Fmi2Status
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import maglev_vehicle_model as model  # noqa: E402 - must follow the sys.path entry above
+
+N_MAG = model.N_MAGNETS
+N_CIR = model.N_CIRCUITS
+N_BOG = model.N_BOGIES
+DEFAULT_SPEED_M_S = 300.0 / 3.6
+# Car centre at t = start time: the default scenario's front magnet 3 m before the first span.
+DEFAULT_X_CAR0_M = -3.0 - 3.75 - 0.9375
+
+# FMI parameter name -> (VehicleParams field, unit, description). Scalars only; the
+# geometry tuples are exposed element-wise below.
+SCALAR_PARAMS: dict[str, tuple[str, str, str]] = {
+    "car_mass": ("car_mass_kg", "kg", "car body mass m_c"),
+    "car_pitch_inertia": ("car_pitch_inertia_kgm2", "kg.m2", "car body pitch inertia I_c"),
+    "bogie_mass": ("bogie_mass_kg", "kg", "mass of one bogie m_b"),
+    "bogie_pitch_inertia": ("bogie_pitch_inertia_kgm2", "kg.m2", "pitch inertia of one bogie I_b"),
+    "spring_stiffness": ("spring_stiffness_n_m", "N/m", "stiffness k_s of one air spring (8 in all)"),
+    "spring_damping": ("spring_damping_ns_m", "N.s/m", "damping c_s of one air spring"),
+    "coil_turns": ("coil_turns", "", "turns N of one magnet coil"),
+    "pole_area": ("pole_area_m2", "m2", "pole face area A of one magnet"),
+    "i0": ("nominal_current_a", "A", "nominal coil current at equilibrium"),
+    "z0": ("nominal_gap_m", "m", "nominal air gap at equilibrium (> 0)"),
+    "R": ("resistance_ohm", "Ohm", "resistance of one magnet circuit"),
+}
+GEOMETRY_PARAMS: dict[str, tuple[str, str]] = {
+    "bogie_offset": ("bogie_offsets_m", "bogie centre ahead of the car centre, a_j"),
+    "spring_offset": ("spring_offsets_m", "air spring ahead of its bogie centre, b_i"),
+    "magnet_offset": ("magnet_offsets_m", "magnet ahead of its bogie centre, e_k"),
+    "sensor_offset": ("sensor_offsets_m", "gap/acceleration sensor ahead of its bogie centre, s_s"),
+}
+
+
+def substeps(step_s: float, max_substep_s: float) -> int:
+    """Number of equal RK4 sub-steps so that none is longer than ``max_substep_s``."""
+    return max(1, math.ceil(step_s / max_substep_s - 1e-9))
+
+
+class MaglevVehicle(Fmi2Slave):
+    """EMS maglev vehicle: 16 magnet forces out, guideway surface and voltages in."""
+
+    author = "maglev-cosim"
+    description = "10-DOF EMS maglev vehicle with 16 electromagnets in 8 circuits (MODEL.md)"
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        self.units: dict[str, str] = {}  # variable name -> unit, added to the XML by fmus/build.py
+        defaults = model.VehicleParams()
+        self._par: dict[str, Any] = {name: getattr(defaults, field) for name, (field, _, _) in SCALAR_PARAMS.items()}
+        self._par["em_model"] = defaults.em_model
+        for name, (field, _) in GEOMETRY_PARAMS.items():
+            for i, value in enumerate(getattr(defaults, field)):
+                self._par[f"{name}[{i + 1}]"] = value
+        self._par.update(speed=DEFAULT_SPEED_M_S, x_car0=DEFAULT_X_CAR0_M, max_substep=1e-3)
+        self._params: model.VehicleParams | None = None
+        self._u = model.VehicleInputs()
+        self._y = np.zeros(model.STATE_SIZE)
+        self._t0 = 0.0
+        self._t = 0.0
+        self._out: dict[str, np.ndarray] | None = None
+        self._register_parameters()
+        self._register_inputs()
+        self._register_outputs()
+
+    # --- variable registration --------------------------------------------------------
+    def _add(self, var: Real | Integer | String, unit: str) -> None:
+        self.register_variable(var, nested=False)
+        if unit:
+            self.units[var.name] = unit
+
+    def _add_parameter(self, name: str, unit: str, description: str, kind: type = Real) -> None:
+        def set_par(value: Any, key: str = name) -> None:
+            self._par[key] = value
+            self._params = None  # derived matrices must be rebuilt
+            self._out = None
+
+        var = kind(
+            name,
+            causality=Fmi2Causality.parameter,
+            variability=Fmi2Variability.fixed,
+            description=description,
+            getter=lambda key=name: self._par[key],
+            setter=set_par,
+        )
+        self._add(var, unit)
+
+    def _register_parameters(self) -> None:
+        for name, (_, unit, text) in SCALAR_PARAMS.items():
+            self._add_parameter(name, unit, text)
+        self._add_parameter("em_model", "", "magnet law: 'nonlinear' (Eq. 10, 11) or 'linear' (Eq. 2, 8)", String)
+        for name, (field, text) in GEOMETRY_PARAMS.items():
+            for i in range(len(getattr(model.VehicleParams(), field))):
+                self._add_parameter(f"{name}[{i + 1}]", "m", f"{text}, number {i + 1} from the rear")
+        self._add_parameter("speed", "m/s", "constant forward speed V (used for x_magnet, x_sensor)")
+        self._add_parameter("x_car0", "m", "track position of the car centre at the start time")
+        self._add_parameter("max_substep", "s", "longest RK4 sub-step inside one doStep")
+
+    def _add_input_array(self, name: str, array: str, n: int, unit: str, text: str) -> None:
+        for i in range(n):
+
+            def set_in(value: float, i: int = i) -> None:
+                getattr(self._u, array)[i] = value
+                self._out = None  # outputs have direct feedthrough from these inputs
+
+            var = Real(
+                f"{name}[{i + 1}]",
+                causality=Fmi2Causality.input,
+                description=f"{text} ({i + 1})",
+                getter=lambda i=i: float(getattr(self._u, array)[i]),
+                setter=set_in,
+            )
+            self._add(var, unit)
+
+    def _register_inputs(self) -> None:
+        self._add_input_array("voltage", "voltage", N_CIR, "V", "voltage deviation applied to circuit")
+        self._add_input_array("w_magnet", "w_magnet", N_MAG, "m", "guideway surface displacement under magnet, down +")
+        self._add_input_array("wdot_magnet", "wdot_magnet", N_MAG, "m/s", "rate of w_magnet seen by the moving magnet")
+        self._add_input_array("w_sensor", "w_sensor", N_CIR, "m", "guideway surface displacement under sensor, down +")
+        self._add_input_array("wdot_sensor", "wdot_sensor", N_CIR, "m/s", "rate of w_sensor seen by the moving sensor")
+
+    def _add_output(self, name: str, key: str, index: int | None, unit: str, text: str) -> None:
+        def get() -> float:
+            value = self._outputs()[key]
+            return float(value if index is None else value[index])
+
+        self._add(Real(name, causality=Fmi2Causality.output, description=text, getter=get), unit)
+
+    def _register_outputs(self) -> None:
+        arrays = [
+            ("force", N_MAG, "N", "total magnet force incl. F_m0, acting down on the rail (up on the bogie)"),
+            ("force_rate", N_MAG, "N/s", "time rate of force"),
+            ("x_magnet", N_MAG, "m", "track position of the magnet"),
+            ("airgap", N_MAG, "m", "air gap deviation at the magnet (total gap = z0 + airgap)"),
+            ("x_sensor", N_CIR, "m", "track position of the sensor"),
+            ("gap", N_CIR, "m", "air gap deviation measured by the sensor"),
+            ("gap_rate", N_CIR, "m/s", "time rate of gap"),
+            ("acc", N_CIR, "m/s2", "absolute vertical acceleration of the sensor, down +"),
+            ("current", N_CIR, "A", "current deviation of the circuit"),
+            ("bogie_acc", N_BOG, "m/s2", "heave acceleration of the bogie, down +"),
+        ]
+        for key, n, unit, text in arrays:
+            for i in range(n):
+                self._add_output(f"{key}[{i + 1}]", key, i, unit, f"{text} ({i + 1})")
+        self._add_output("carbody_acc", "carbody_acc", None, "m/s2", "car body heave acceleration, down +")
+        self._add_output("carbody_pitch_acc", "carbody_pitch_acc", None, "rad/s2", "car body pitch acceleration")
+        contact = Integer(
+            "contact_magnet",
+            causality=Fmi2Causality.output,
+            variability=Fmi2Variability.discrete,
+            description="0, or the number of the first magnet whose total gap z0 + airgap <= 0 (it hit the rail)",
+            getter=lambda: int(self._outputs()["contact_magnet"]),
+        )
+        self._add(contact, "")
+
+    # --- model evaluation ---------------------------------------------------------------
+    def params(self) -> model.VehicleParams:
+        """The model parameters from the FMU parameters (raises ValueError if impossible)."""
+        if self._params is None:
+            self._params = build_params(self._par)
+        return self._params
+
+    def _outputs(self) -> dict[str, np.ndarray]:
+        """All outputs at the current time from the state and the current inputs (cached)."""
+        if self._out is None:
+            self._out = vehicle_outputs(self._y, self._u, self._car_position(self._t), self.params())
+        return self._out
+
+    def _car_position(self, t: float) -> float:
+        return self._par["x_car0"] + self._par["speed"] * (t - self._t0)
+
+    # --- FMI functions ----------------------------------------------------------------------
+    def setup_experiment(self, start_time: float, stop_time: float | None = None, tolerance: float | None = None) -> None:
+        self._t0 = self._t = float(start_time)
+
+    def exit_initialization_mode(self) -> None:
+        problems = parameter_problems(self._par)
+        if problems:
+            for text in problems:
+                self.log(f"{self.instance_name}: bad parameter: {text}", Fmi2Status.error)
+            # pythonfmu turns any exception into fmi2Fatal; the log lines above say why.
+            raise ValueError("; ".join(problems))
+        self._out = None
+
+    def do_step(self, current_time: float, step_size: float) -> bool:
+        p = self.params()
+        n = substeps(step_size, self._par["max_substep"])
+        y = model.advance(self._y, self._u, step_size, p, n)
+        if not np.all(np.isfinite(y)):
+            self.log(f"t = {current_time + step_size:.6f} s: vehicle state became non-finite; step rejected", Fmi2Status.error)
+            return False
+        self._y, self._t, self._out = y, current_time + step_size, None
+        hit = int(self._outputs()["contact_magnet"])
+        if hit:
+            j = (hit - 1) // 4 + 1
+            self.log(
+                f"t = {self._t:.6f} s: magnet {hit} (bogie {j}) touched the rail at x = "
+                f"{self._outputs()['x_magnet'][hit - 1]:.3f} m (total gap <= 0)",
+                Fmi2Status.error,
+            )
+            return False
+        return True
+
+    # --- FMU state (rollback and serialisation) ---------------------------------------------
+    def _get_fmu_state(self) -> dict[str, Any]:
+        """A JSON-ready snapshot: floats survive json exactly (repr round-trips)."""
+        return {
+            "y": self._y.tolist(),
+            "t": self._t,
+            "t0": self._t0,
+            "par": dict(self._par),
+            "u": {k: getattr(self._u, k).tolist() for k in INPUT_ARRAYS},
+        }
+
+    def _set_fmu_state(self, state: dict[str, Any]) -> None:
+        self._y = np.array(state["y"], dtype=float)
+        self._t, self._t0 = float(state["t"]), float(state["t0"])
+        self._par = dict(state["par"])
+        self._u = model.VehicleInputs(**{k: np.array(v, dtype=float) for k, v in state["u"].items()})
+        self._params, self._out = None, None
+
+    @staticmethod
+    def _fmu_state_to_bytes(state: dict[str, Any]) -> bytes:
+        return json.dumps(state).encode("utf-8")
+
+    @staticmethod
+    def _fmu_state_from_bytes(data: bytes) -> dict[str, Any]:
+        return json.loads(data.decode("utf-8"))
+
+    # --- interface metadata used by fmus/build.py -------------------------------------------
+    def output_dependencies(self) -> dict[str, list[str]]:
+        """Inputs each output depends on directly (feedthrough), for ModelStructure."""
+        return vehicle_dependencies(model.VehicleParams())
+
+
+INPUT_ARRAYS = ("voltage", "w_magnet", "wdot_magnet", "w_sensor", "wdot_sensor")
+
+
+def build_params(par: dict[str, Any]) -> model.VehicleParams:
+    """VehicleParams from FMI parameter values (raises ValueError with every problem)."""
+    kwargs: dict[str, Any] = {field: float(par[name]) for name, (field, _, _) in SCALAR_PARAMS.items()}
+    for name, (field, _) in GEOMETRY_PARAMS.items():
+        n = len(getattr(model.VehicleParams(), field))
+        kwargs[field] = tuple(float(par[f"{name}[{i + 1}]"]) for i in range(n))
+    kwargs["em_model"] = str(par["em_model"]).strip().lower()
+    return model.VehicleParams(**kwargs)
+
+
+def parameter_problems(par: dict[str, Any]) -> list[str]:
+    """Readable messages for every impossible parameter (empty if all are fine)."""
+    problems = []
+    try:
+        build_params(par)
+    except ValueError as exc:
+        problems.append(str(exc))
+    if not (math.isfinite(par["speed"]) and par["speed"] >= 0):
+        problems.append(f"speed = {par['speed']!r} must be a finite number >= 0 m/s")
+    if not math.isfinite(par["x_car0"]):
+        problems.append(f"x_car0 = {par['x_car0']!r} must be finite")
+    if not (math.isfinite(par["max_substep"]) and par["max_substep"] > 0):
+        problems.append(f"max_substep = {par['max_substep']!r} must be a finite number > 0 s")
+    return problems
+
+
+def vehicle_outputs(y: np.ndarray, u: model.VehicleInputs, x_car_m: float, p: model.VehicleParams) -> dict[str, np.ndarray]:
+    """Every FMU output from state ``y``, inputs ``u`` and car-centre position [m]."""
+    m = p.matrices
+    r = model.respond(y, u.w_magnet, u.w_sensor, u.wdot_sensor, p)
+    q, qd, di = model.split_state(y)
+    didt = model.current_rate(di, r.sensor_gap, r.sensor_gap_rate, u.voltage, p)
+    airgap_rate = m.magnet @ qd - u.wdot_magnet
+    contact = model.contact_magnets(r.magnet_gap, p)
+    return {
+        "force": r.force,
+        "force_rate": model.magnet_force_rate(di, didt, r.magnet_gap, airgap_rate, p),
+        "x_magnet": x_car_m + m.magnet_x_m,
+        "airgap": r.magnet_gap,
+        "x_sensor": x_car_m + m.sensor_x_m,
+        "gap": r.sensor_gap,
+        "gap_rate": r.sensor_gap_rate,
+        "acc": r.sensor_acc,
+        "current": di.copy(),
+        "bogie_acc": r.qdd[2 : 2 + N_BOG],
+        "carbody_acc": np.float64(r.qdd[0]),
+        "carbody_pitch_acc": np.float64(r.qdd[1]),
+        "contact_magnet": np.int64(contact[0] + 1 if contact.size else 0),
+    }
+
+
+def vehicle_dependencies(p: model.VehicleParams) -> dict[str, list[str]]:
+    """Direct input dependencies of every output, read off the model's matrices.
+
+    Accelerations depend on the magnet forces through ``M^-1 G^T``: a sensor or bogie
+    feels only the magnets of its own bogie, the car body none (it hangs on springs).
+    """
+    m = p.matrices
+    magnet_dofs = m.magnet != 0  # (16, 10)
+    acc_magnets = (np.abs(m.sensor) @ magnet_dofs.T) != 0  # (8, 16)
+    deps: dict[str, list[str]] = {}
+    for k in range(N_MAG):
+        c = int(m.magnet_circuit[k])
+        own = [f"w_magnet[{k + 1}]"]
+        deps[f"force[{k + 1}]"] = own
+        deps[f"airgap[{k + 1}]"] = own
+        deps[f"x_magnet[{k + 1}]"] = []
+        deps[f"force_rate[{k + 1}]"] = own + [
+            f"wdot_magnet[{k + 1}]",
+            f"voltage[{c + 1}]",
+            f"w_sensor[{c + 1}]",
+            f"wdot_sensor[{c + 1}]",
+        ]
+    for c in range(N_CIR):
+        deps[f"x_sensor[{c + 1}]"] = []
+        deps[f"gap[{c + 1}]"] = [f"w_sensor[{c + 1}]"]
+        deps[f"gap_rate[{c + 1}]"] = [f"wdot_sensor[{c + 1}]"]
+        deps[f"acc[{c + 1}]"] = [f"w_magnet[{k + 1}]" for k in np.flatnonzero(acc_magnets[c])]
+        deps[f"current[{c + 1}]"] = []
+    for j in range(N_BOG):
+        deps[f"bogie_acc[{j + 1}]"] = [f"w_magnet[{k + 1}]" for k in np.flatnonzero(magnet_dofs[:, 2 + j])]
+    deps["carbody_acc"] = [f"w_magnet[{k + 1}]" for k in np.flatnonzero(magnet_dofs[:, 0])]
+    deps["carbody_pitch_acc"] = [f"w_magnet[{k + 1}]" for k in np.flatnonzero(magnet_dofs[:, 1])]
+    deps["contact_magnet"] = [f"w_magnet[{k + 1}]" for k in range(N_MAG)]
+    return deps

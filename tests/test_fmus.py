@@ -1,0 +1,533 @@
+"""The three FMUs: validity, agreement with their model modules, state rollback, bad
+parameters, and loading together in one process (fmpy FMU2Slave, pythonfmu binaries)."""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import re
+import subprocess
+import sys
+import textwrap
+import time
+import venv
+from pathlib import Path
+from xml.etree import ElementTree as ET
+from zipfile import ZipFile
+
+import numpy as np
+import pytest
+from fmpy import extract, read_model_description
+from fmpy.fmi1 import FMICallException
+from fmpy.fmi2 import (
+    FMU2Slave,
+    fmi2CallbackAllocateMemoryTYPE,
+    fmi2CallbackFreeMemoryTYPE,
+    fmi2CallbackFunctions,
+    fmi2CallbackLoggerTYPE,
+)
+from fmpy.validation import validate_fmu
+
+from fmus import build
+from fmus.controller import maglev_controller_model as ctl
+from fmus.guideway import maglev_guideway_model as gw
+from fmus.vehicle import maglev_vehicle_model as veh
+
+ROOT = Path(__file__).resolve().parents[1]
+DT = 1e-3
+N_STEPS = 50
+LOG: list[tuple[str, int, str, str]] = []  # (instance, status, category, message)
+
+
+def _logger(env, instance, status, category, message) -> None:  # noqa: ANN001 - ctypes callback
+    decode = lambda b: b.decode("utf-8", "replace") if b else ""  # noqa: E731
+    LOG.append((decode(instance), status, decode(category), decode(message)))
+
+
+def _callbacks() -> fmi2CallbackFunctions:
+    """fmpy callbacks that capture log messages (the proxy expands printf arguments)."""
+    from fmpy.logging import addLoggerProxy
+
+    libc = ctypes.CDLL(None)
+    libc.calloc.restype = ctypes.c_void_p
+    cb = fmi2CallbackFunctions()
+    cb.logger = fmi2CallbackLoggerTYPE(_logger)
+    cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(libc.calloc)
+    cb.freeMemory = fmi2CallbackFreeMemoryTYPE(libc.free)
+    addLoggerProxy(ctypes.byref(cb))
+    return cb
+
+
+CALLBACKS = _callbacks()
+
+
+class Fmu:
+    """A started FMU instance addressed by variable names."""
+
+    def __init__(self, path: Path, unzipdir: str, name: str, params: dict | None = None, start: float = 0.0) -> None:
+        md = read_model_description(str(path))
+        self.variables = {v.name: v for v in md.modelVariables}
+        self.slave = FMU2Slave(
+            guid=md.guid, unzipDirectory=unzipdir, modelIdentifier=md.coSimulation.modelIdentifier, instanceName=name
+        )
+        self.slave.instantiate(callbacks=CALLBACKS, loggingOn=True)
+        self.slave.setupExperiment(startTime=start)
+        self.slave.enterInitializationMode()
+        self.set(params or {})
+        self.slave.exitInitializationMode()
+        self.t = start
+
+    def set(self, values: dict) -> None:
+        for name, value in values.items():
+            v = self.variables[name]
+            if v.type == "Real":
+                self.slave.setReal([v.valueReference], [float(value)])
+            elif v.type == "Integer":
+                self.slave.setInteger([v.valueReference], [int(value)])
+            elif v.type == "Boolean":
+                self.slave.setBoolean([v.valueReference], [bool(value)])
+            else:
+                self.slave.setString([v.valueReference], [str(value)])
+
+    def set_array(self, name: str, values: np.ndarray) -> None:
+        vrs = [self.variables[f"{name}[{i + 1}]"].valueReference for i in range(len(values))]
+        self.slave.setReal(vrs, [float(x) for x in values])
+
+    def get(self, name: str, n: int | None = None) -> np.ndarray | float:
+        if n is None:
+            return self.slave.getReal([self.variables[name].valueReference])[0]
+        return np.array(self.slave.getReal([self.variables[f"{name}[{i + 1}]"].valueReference for i in range(n)]))
+
+    def step(self, dt: float = DT) -> None:
+        self.slave.doStep(self.t, dt)
+        self.t += dt
+
+    def free(self) -> None:
+        self.slave.terminate()
+        self.slave.freeInstance()
+
+
+@pytest.fixture(scope="session")
+def fmus(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """Build the three FMUs once (in a subprocess, via ensure_fmus)."""
+    return build.ensure_fmus(tmp_path_factory.mktemp("fmus"))
+
+
+@pytest.fixture(scope="session")
+def unzipped(fmus: dict[str, Path]) -> dict[str, str]:
+    return {key: extract(str(path)) for key, path in fmus.items()}
+
+
+def make(fmus: dict[str, Path], unzipped: dict[str, str], key: str, params: dict | None = None, name: str = "") -> Fmu:
+    return Fmu(fmus[key], unzipped[key], name or key, params)
+
+
+def close(actual: np.ndarray, expected: np.ndarray, rel: float = 1e-9) -> bool:
+    scale = max(float(np.max(np.abs(expected))), 1e-30)
+    return bool(np.max(np.abs(np.asarray(actual) - expected)) <= rel * scale)
+
+
+# --- validity and structure -------------------------------------------------------------
+@pytest.mark.parametrize("key", ["vehicle", "guideway", "controller"])
+def test_fmpy_validate_passes(fmus: dict[str, Path], key: str) -> None:
+    assert validate_fmu(str(fmus[key])) == []
+
+
+def _structure(path: Path) -> tuple[dict[str, list[str]], dict[str, list[str]], dict[str, str]]:
+    """(Outputs deps, InitialUnknowns deps, units) by variable name, read from the XML."""
+    root = ET.fromstring(ZipFile(path).read("modelDescription.xml"))
+    svs = list(root.find("ModelVariables"))
+    names = [sv.get("name") for sv in svs]
+    units = {sv.get("name"): sv[0].get("unit", "") for sv in svs}
+
+    def deps(tag: str) -> dict[str, list[str]]:
+        out = {}
+        for u in root.find("ModelStructure").find(tag):
+            out[names[int(u.get("index")) - 1]] = [names[int(i) - 1] for i in u.get("dependencies", "").split()]
+        return out
+
+    return deps("Outputs"), deps("InitialUnknowns"), units
+
+
+def test_model_structure_declares_true_feedthrough(fmus: dict[str, Path]) -> None:
+    out, init, units = _structure(fmus["controller"])
+    assert out["voltage[3]"] == ["acc[3]"] and units["voltage[3]"] == "V"
+    assert "acc[3]" in init["voltage[3]"] and "k1" in init["voltage[3]"]
+    out, _, units = _structure(fmus["guideway"])
+    assert out and all(d == [] for d in out.values())
+    assert units["w_magnet[1]"] == "m" and units["moment_mid"] == "N.m"
+    out, _, units = _structure(fmus["vehicle"])
+    assert out["force[5]"] == out["airgap[5]"] == ["w_magnet[5]"]
+    assert out["gap[2]"] == ["w_sensor[2]"]
+    assert out["acc[1]"] == out["bogie_acc[1]"] == [f"w_magnet[{k}]" for k in range(1, 5)]
+    assert out["carbody_acc"] == [] and out["current[1]"] == [] and out["x_magnet[16]"] == []
+    assert set(out["force_rate[3]"]) == {"w_magnet[3]", "wdot_magnet[3]", "voltage[2]", "w_sensor[2]", "wdot_sensor[2]"}
+    assert units["force[1]"] == "N" and units["acc[1]"] == "m/s2"
+
+
+def test_vehicle_dependencies_match_numerical_feedthrough(fmus: dict[str, Path], unzipped: dict[str, str]) -> None:
+    """Perturb each input and see which outputs move at once: exactly the declared ones."""
+    declared, _, _ = _structure(fmus["vehicle"])
+    f = make(fmus, unzipped, "vehicle")
+    try:
+        f.set_array("w_magnet", 1e-4 * np.arange(1, 17))  # off equilibrium so no derivative vanishes
+        f.set_array("voltage", np.linspace(-5, 5, 8))
+        f.step()
+        outputs = [n for n, v in f.variables.items() if v.causality == "output" and v.type == "Real"]
+        inputs = [n for n, v in f.variables.items() if v.causality == "input"]
+        vrs = [f.variables[n].valueReference for n in outputs]
+        base = np.array(f.slave.getReal(vrs))
+        observed: dict[str, set[str]] = {n: set() for n in outputs}
+        for name in inputs:
+            old = f.get(name)
+            f.set({name: old + 1e-4})
+            moved = np.abs(np.array(f.slave.getReal(vrs)) - base) > 1e-12 * (1 + np.abs(base))
+            f.set({name: old})
+            for o in np.flatnonzero(moved):
+                observed[outputs[o]].add(name)
+        for name in outputs:
+            assert observed[name] == set(declared[name]), name
+    finally:
+        f.free()
+
+
+def test_guideway_default_geometry_is_the_vehicle_geometry(fmus: dict[str, Path], unzipped: dict[str, str]) -> None:
+    v = make(fmus, unzipped, "vehicle")
+    g = make(fmus, unzipped, "guideway")
+    try:
+        assert np.array_equal(v.get("x_magnet", 16), g.get("x_magnet", 16))
+        assert np.array_equal(v.get("x_sensor", 8), g.get("x_sensor", 8))
+        m = veh.VehicleParams().matrices
+        assert np.allclose(g.get("x_magnet", 16) - g.get("x_magnet", 16).mean(), m.magnet_x_m, atol=1e-12)
+    finally:
+        v.free()
+        g.free()
+
+
+# --- each FMU against its model module ----------------------------------------------------
+def _vehicle_inputs(n: int) -> veh.VehicleInputs:
+    t = n * DT
+    k = np.arange(16)
+    c = np.arange(8)
+    return veh.VehicleInputs(
+        voltage=5.0 * np.sin(40 * t + c),  # open loop: small enough to stay clear of the rail
+        w_magnet=2e-4 * np.sin(30 * t + 0.3 * k),
+        wdot_magnet=6e-3 * np.cos(30 * t + 0.3 * k),
+        w_sensor=2e-4 * np.sin(30 * t + 0.5 * c),
+        wdot_sensor=6e-3 * np.cos(30 * t + 0.5 * c),
+    )
+
+
+@pytest.mark.parametrize("em", ["nonlinear", "linear"])
+def test_vehicle_fmu_matches_model(fmus: dict[str, Path], unzipped: dict[str, str], em: str) -> None:
+    p = veh.VehicleParams(em_model=em)
+    f = make(fmus, unzipped, "vehicle", {"em_model": em, "x_car0": 12.5, "speed": 50.0})
+    y = np.zeros(veh.STATE_SIZE)
+    try:
+        for n in range(N_STEPS):
+            u = _vehicle_inputs(n)
+            for name in ("voltage", "w_magnet", "wdot_magnet", "w_sensor", "wdot_sensor"):
+                f.set_array(name, getattr(u, name))
+            r = veh.respond(y, u.w_magnet, u.w_sensor, u.wdot_sensor, p)
+            _, qd, di = veh.split_state(y)
+            didt = veh.current_rate(di, r.sensor_gap, r.sensor_gap_rate, u.voltage, p)
+            rate = veh.magnet_force_rate(di, didt, r.magnet_gap, p.matrices.magnet @ qd - u.wdot_magnet, p)
+            assert close(f.get("force", 16), r.force)
+            assert close(f.get("force_rate", 16), rate)
+            assert close(f.get("airgap", 16), r.magnet_gap)
+            assert close(f.get("gap", 8), r.sensor_gap)
+            assert close(f.get("gap_rate", 8), r.sensor_gap_rate)
+            assert close(f.get("acc", 8), r.sensor_acc)
+            assert close(f.get("bogie_acc", 4), r.qdd[2:6])
+            assert close(f.get("carbody_acc"), r.qdd[0]) and close(f.get("carbody_pitch_acc"), r.qdd[1])
+            assert close(f.get("current", 8), di)
+            assert close(f.get("x_magnet", 16), 12.5 + 50.0 * n * DT + p.matrices.magnet_x_m)
+            f.step()
+            y = veh.advance(y, u, DT, p)
+        assert np.max(np.abs(y[veh.N_DOF : 2 * veh.N_DOF])) > 1e-4  # the inputs did move the vehicle
+    finally:
+        f.free()
+
+
+def test_guideway_fmu_matches_model(fmus: dict[str, Path], unzipped: dict[str, str]) -> None:
+    p = gw.GuidewayParams(n_spans=2, monitor_span=1, n_modes=4)
+    x, z, scale = gw.standard_profile("KIMM03")
+    irr = gw.Irregularity(x, z, scale=scale * 0.7, fade_in_m=5.0)
+    speed, x_car0 = 80.0, 27.0  # loads on both spans, mostly on span 2
+    rel = veh.VehicleParams().matrices
+    f = make(
+        fmus,
+        unzipped,
+        "guideway",
+        {"n_spans": 2, "monitor_span": 2, "n_modes": 4, "profile": "KIMM03", "profile_scale": 0.7, "fade_in_length": 5.0}
+        | {"speed": speed, "x_car0": x_car0},
+    )
+    q = np.zeros(p.state_shape)
+    qd = np.zeros(p.state_shape)
+    f0 = veh.VehicleParams().static_magnet_force_n
+    try:
+        for n in range(N_STEPS):
+            t = n * DT
+            force = f0 * (1 + 0.2 * np.sin(50 * t + np.arange(16)))
+            force_rate = f0 * 0.2 * 50 * np.cos(50 * t + np.arange(16))
+            f.set_array("force", force)
+            f.set_array("force_rate", force_rate)
+            xc = x_car0 + speed * t
+            xs = xc + np.concatenate((rel.magnet_x_m, rel.sensor_x_m))
+            s = gw.surface(gw.modal_points(xs, p), xs, q, qd, speed, irr)
+            assert close(f.get("w_magnet", 16), s.w[:16]) and close(f.get("wdot_magnet", 16), s.wdot[:16])
+            assert close(f.get("w_sensor", 8), s.w[16:]) and close(f.get("wdot_sensor", 8), s.wdot[16:])
+            if n:
+                assert close(f.get("deflection_mid"), gw.midspan_deflection(q, p))
+                assert close(f.get("moment_mid"), gw.midspan_moment(q, p))
+            f.step()
+            q, qd = gw.advance(q, qd, xc + rel.magnet_x_m, speed, force, force_rate, DT, p)
+        assert gw.midspan_deflection(q, p) > 1e-4  # the loads did bend span 2 (0-based 1)
+    finally:
+        f.free()
+
+
+def test_controller_fmu_matches_model_for_any_step(fmus: dict[str, Path], unzipped: dict[str, str]) -> None:
+    ss = ctl.utm01_matrices(ctl.ControllerParams(k2=400.0))
+    f = make(fmus, unzipped, "controller", {"k2": 400.0})
+    x = np.zeros((8, 5))
+    steps = [DT, DT / 2, 2 * DT] * (N_STEPS // 3)
+    try:
+        t = 0.0
+        for h in steps:
+            c = np.arange(8)
+            acc, gap = 2.0 * np.sin(20 * t + c), 1e-3 * np.cos(15 * t + c)
+            acc_rate, gap_rate = 40.0 * np.cos(20 * t + c), -15e-3 * np.sin(15 * t + c)
+            for name, value in (("acc", acc), ("gap", gap), ("acc_rate", acc_rate), ("gap_rate", gap_rate)):
+                f.set_array(name, value)
+            y = ctl.measurements(acc, gap)
+            assert close(f.get("voltage", 8), ctl.voltage(x, y, ss))
+            f.step(h)
+            x = ctl.advance(x, y, ctl.measurements(acc_rate, gap_rate), ctl.discretise(ss, h))
+            t += h
+        assert np.max(np.abs(x)) > 1e-3
+    finally:
+        f.free()
+
+
+# --- state rollback -----------------------------------------------------------------------------
+def _run(f: Fmu, key: str, n: int, outputs: list[tuple[str, int | None]]) -> np.ndarray:
+    """Set deterministic inputs, step n times and return the outputs after each step."""
+    rows = []
+    for i in range(n):
+        k = np.arange(16)
+        if key == "vehicle":
+            u = _vehicle_inputs(i)
+            for name in ("voltage", "w_magnet", "wdot_magnet", "w_sensor", "wdot_sensor"):
+                f.set_array(name, getattr(u, name))
+        elif key == "guideway":
+            f.set_array("force", 14e3 * (1 + 0.1 * np.sin(k + i)))
+        else:
+            f.set_array("acc", np.sin(np.arange(8) + i))
+            f.set_array("gap", 1e-3 * np.cos(np.arange(8) + i))
+        f.step()
+        rows.append(np.concatenate([np.atleast_1d(f.get(name, size)) for name, size in outputs]))
+    return np.array(rows)
+
+
+OUTPUTS = {
+    "vehicle": [("force", 16), ("acc", 8), ("current", 8), ("carbody_acc", None)],
+    "guideway": [("w_magnet", 16), ("wdot_sensor", 8), ("moment_mid", None)],
+    "controller": [("voltage", 8)],
+}
+START = {"vehicle": {}, "guideway": {"x_car0": 5.0}, "controller": {}}
+
+
+@pytest.mark.parametrize("key", ["vehicle", "guideway", "controller"])
+def test_state_get_set_and_serialise_round_trip(fmus: dict[str, Path], unzipped: dict[str, str], key: str) -> None:
+    f = make(fmus, unzipped, key, START[key])
+    try:
+        _run(f, key, 5, OUTPUTS[key])
+        t_saved = f.t
+        state = f.slave.getFMUstate()
+        first = _run(f, key, 10, OUTPUTS[key])
+        f.slave.setFMUstate(state)
+        f.t = t_saved
+        again = _run(f, key, 10, OUTPUTS[key])
+        assert np.array_equal(first, again)
+        blob = f.slave.serializeFMUstate(state)
+        f.slave.freeFMUstate(state)
+        _run(f, key, 3, OUTPUTS[key])  # move on, then come back from the bytes
+        restored = f.slave.deSerializeFMUstate(blob)
+        f.slave.setFMUstate(restored)
+        f.t = t_saved
+        assert np.array_equal(first, _run(f, key, 10, OUTPUTS[key]))
+        assert not np.array_equal(first[0], first[-1])  # the outputs did change over the steps
+    finally:
+        f.free()
+
+
+# --- bad parameters ------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("key", "params", "expect"),
+    [
+        ("vehicle", {"z0": -0.001}, "nominal_gap_m"),
+        ("vehicle", {"em_model": "quadratic"}, "em_model"),
+        ("guideway", {"profile": "KIMM09"}, "KIMM09"),
+        ("guideway", {"monitor_span": 4}, "monitor_span"),
+        ("controller", {"T4": 0.0}, "T4"),
+    ],
+)
+def test_bad_parameter_is_rejected_with_a_log_line(
+    fmus: dict[str, Path], unzipped: dict[str, str], key: str, params: dict, expect: str
+) -> None:
+    LOG.clear()
+    name = f"bad_{key}"
+    t0 = time.perf_counter()
+    with pytest.raises(FMICallException) as err:
+        make(fmus, unzipped, key, params, name=name)
+    assert time.perf_counter() - t0 < 10.0
+    assert "fmi2ExitInitializationMode" in str(err.value) and ("error" in str(err.value) or "fatal" in str(err.value))
+    lines = [msg for inst, status, _, msg in LOG if inst == name and status >= 3]
+    assert any("bad parameter" in m and expect in m for m in lines), LOG
+    # the process and the other FMUs are still fine
+    good = make(fmus, unzipped, key)
+    good.step()
+    good.free()
+
+
+def test_contact_with_the_rail_stops_the_step(fmus: dict[str, Path], unzipped: dict[str, str]) -> None:
+    f = make(fmus, unzipped, "vehicle", name="contact")
+    LOG.clear()
+    try:
+        f.set_array("w_magnet", np.r_[np.zeros(5), 0.009, np.zeros(10)])  # rail 9 mm down at magnet 6
+        with pytest.raises(FMICallException):
+            f.step()
+        assert f.slave.getInteger([f.variables["contact_magnet"].valueReference]) == [6]
+        assert any("magnet 6 (bogie 2) touched the rail" in m for *_, m in LOG), LOG
+    finally:
+        f.free()
+
+
+# --- all three together --------------------------------------------------------------------
+def test_three_fmus_in_one_process_coupled(fmus: dict[str, Path], unzipped: dict[str, str]) -> None:
+    """Closed loop at rest on the rigid approach: everything stays in equilibrium, and each
+    FMU imported its model module from its own resources folder."""
+    v = make(fmus, unzipped, "vehicle", name="v")
+    g = make(fmus, unzipped, "guideway", {"profile": "none"}, name="g")
+    c = make(fmus, unzipped, "controller", name="c")
+    try:
+        for key in ("vehicle", "guideway", "controller"):
+            module = sys.modules[f"maglev_{key}_model"]
+            assert Path(module.__file__).resolve().is_relative_to(Path(unzipped[key]).resolve())
+        f0 = veh.VehicleParams().static_magnet_force_n
+        for _ in range(20):
+            for name in ("w_magnet", "wdot_magnet"):
+                v.set_array(name, g.get(name, 16))
+            for name in ("w_sensor", "wdot_sensor"):
+                v.set_array(name, g.get(name, 8))
+            c.set_array("acc", v.get("acc", 8))
+            c.set_array("gap", v.get("gap", 8))
+            v.set_array("voltage", c.get("voltage", 8))
+            g.set_array("force", v.get("force", 16))
+            for f in (v, g, c):
+                f.step()
+        assert np.allclose(v.get("force", 16), f0, rtol=1e-12)
+        assert np.allclose(c.get("voltage", 8), 0.0, atol=1e-12)
+    finally:
+        for f in (v, g, c):
+            f.free()
+
+
+# --- building -----------------------------------------------------------------------------------
+def test_ensure_fmus_builds_only_when_stale(tmp_path: Path) -> None:
+    paths = build.ensure_fmus(tmp_path)
+    assert sorted(paths) == ["controller", "guideway", "vehicle"]
+    assert [p.name for p in paths.values()] == ["maglev_vehicle.fmu", "maglev_guideway.fmu", "maglev_controller.fmu"]
+    stamps = {k: p.stat().st_mtime_ns for k, p in paths.items()}
+    assert {k: p.stat().st_mtime_ns for k, p in build.ensure_fmus(tmp_path).items()} == stamps
+    os.utime(paths["controller"], (0, 0))  # older than its sources
+    again = build.ensure_fmus(tmp_path)
+    assert again["controller"].stat().st_mtime_ns > 0 and again["vehicle"].stat().st_mtime_ns == stamps["vehicle"]
+
+
+def test_interface_doc_names_every_variable(fmus: dict[str, Path]) -> None:
+    doc = (ROOT / "docs" / "interface.md").read_text()
+    for path in fmus.values():
+        for v in read_model_description(str(path)).modelVariables:
+            base = re.sub(r"\[\d+\]$", "", v.name)
+            assert f"`{base}" in doc, f"{path.name}: {v.name} is not documented in docs/interface.md"
+
+
+BARE_SCRIPT = textwrap.dedent(
+    """
+    import sys
+    import numpy as np
+    from fmpy import extract, read_model_description
+    from fmpy.fmi2 import FMU2Slave
+    try:
+        import fmus  # noqa: F401
+        sys.exit("the project is importable: not a bare environment")
+    except ImportError:
+        pass
+    out = {}
+    for path in sys.argv[1:]:
+        md = read_model_description(path)
+        s = FMU2Slave(guid=md.guid, unzipDirectory=extract(path),
+                      modelIdentifier=md.coSimulation.modelIdentifier, instanceName=md.modelName)
+        s.instantiate()
+        s.setupExperiment(startTime=0.0)
+        s.enterInitializationMode()
+        s.exitInitializationMode()
+        names = {v.name: v.valueReference for v in md.modelVariables}
+        if md.modelName == "MaglevController":  # a gap error, so that something happens
+            s.setReal([names["gap[%d]" % k] for k in range(1, 9)], [1e-3] * 8)
+        for n in range(10):
+            s.doStep(n * 1e-3, 1e-3)
+        real_outputs = [v.valueReference for v in md.modelVariables if v.causality == "output" and v.type == "Real"]
+        out[md.modelName] = s.getReal(real_outputs)
+    assert all(np.all(np.isfinite(v)) for v in out.values())
+    print(len(out), "FMUs ran")
+    """
+)
+
+
+@pytest.mark.slow
+def test_fmus_run_without_the_project_installed(fmus: dict[str, Path], tmp_path: Path) -> None:
+    """A fresh venv with only numpy, scipy, fmpy and pythonfmu (pip may use its cache).
+
+    Set MAGLEV_BARE_PYTHON to the interpreter of such a venv to skip creating one."""
+    python = os.environ.get("MAGLEV_BARE_PYTHON")
+    if not python:
+        env_dir = tmp_path / "bare"
+        python = str(env_dir / "bin" / "python")
+        try:
+            venv.create(env_dir, with_pip=True)
+            pip = [python, "-m", "pip", "install", "-q", "numpy", "scipy", "fmpy", "pythonfmu"]
+            subprocess.run(pip, check=True, capture_output=True, timeout=300)
+        except (subprocess.SubprocessError, OSError) as exc:
+            pytest.skip(f"cannot create a bare venv here: {exc}")
+    script = tmp_path / "run_bare.py"
+    script.write_text(BARE_SCRIPT)
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
+    proc = subprocess.run(
+        [python, str(script), *map(str, fmus.values())],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "3 FMUs ran" in proc.stdout
+
+
+def test_maglev_build_command_builds_valid_fmus(tmp_path: Path) -> None:
+    # a subprocess, so that this process's sys.modules stay clean of the build's imports
+    cmd = [sys.executable, "-m", "orchestrator.cli", "build", "--out", str(tmp_path), "--only", "controller"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr
+    assert "valid" in proc.stdout and (tmp_path / "maglev_controller.fmu").is_file()
+    assert not (tmp_path / "maglev_vehicle.fmu").exists()
+
+
+def test_build_in_process_leaves_no_modules_behind(tmp_path: Path) -> None:
+    before = set(sys.modules)
+    path = build.build_fmu("controller", tmp_path)
+    assert validate_fmu(str(path)) == []
+    assert not {"maglev_controller_fmu", "maglev_controller_model"} & (set(sys.modules) - before)
