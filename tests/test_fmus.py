@@ -531,3 +531,14 @@ def test_build_in_process_leaves_no_modules_behind(tmp_path: Path) -> None:
     path = build.build_fmu("controller", tmp_path)
     assert validate_fmu(str(path)) == []
     assert not {"maglev_controller_fmu", "maglev_controller_model"} & (set(sys.modules) - before)
+
+
+@pytest.mark.parametrize("em", ["linear", "nonlinear"])
+def test_magnet_force_rate_is_the_time_derivative_of_the_force(em: str) -> None:
+    p = veh.VehicleParams(em_model=em)
+    rng = np.random.default_rng(7)
+    di, didt = rng.normal(size=8), 10 * rng.normal(size=8)
+    dz, dzdot = 1e-3 * rng.normal(size=16), 1e-2 * rng.normal(size=16)
+    h = 1e-6
+    numeric = (veh.magnet_force(di + h * didt, dz + h * dzdot, p) - veh.magnet_force(di - h * didt, dz - h * dzdot, p)) / (2 * h)
+    assert close(veh.magnet_force_rate(di, didt, dz, dzdot, p), numeric, rel=1e-8)
