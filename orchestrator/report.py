@@ -247,7 +247,11 @@ def plot_stability(cases: list[Row], settings: dict[str, Any], path: Path) -> No
     ax.set_xlabel("nominal air gap z0 [mm] (i0 ~ z0)")
     ax.set_ylabel("first diverging speed [km/h]")
     ax.set_ylim(0, settings["high"] + 80)
-    ax.set_title(f"Stability map (nonlinear): ▲ = stable up to {settings['high']:g} km/h, bar = bisection bracket", fontsize=10)
+    ax.set_title(
+        f"Stability map (nonlinear): ▲ stable up to {settings['high']:g} km/h, ● with bar = bisection bracket, "
+        f"▼ diverges already at {settings['low']:g} km/h",
+        fontsize=10,
+    )
     ax.grid(True, alpha=0.3)
     ax.legend()
     fig.tight_layout()
@@ -392,6 +396,7 @@ def findings_fig9(rows: list[Row] | None) -> list[Finding]:
                 "reproduced" if median < SMALL_DIFFERENCE else "not reproduced",
             )
         )
+    out += _amplification_finding(rows)
     smaller = []
     for em in ("linear", "nonlinear"):
         for _k, _label, mx, _rms in RESPONSES:
@@ -428,6 +433,31 @@ def findings_fig9(rows: list[Row] | None) -> list[Finding]:
         )
     )
     return out
+
+
+def _amplification_finding(rows: list[Row]) -> list[Finding]:
+    """Conclusion 2: the nonlinear force amplifies the responses where the gap gets small."""
+    pairs = []  # (nonlinear/linear peak voltage, smallest nonlinear gap [mm], ratio, speed)
+    for ratio in sorted({r[RATIO] for r in rows}):
+        lin = by_speed(ok(select(rows, guideway__deflection_ratio=ratio, run__em_model="linear")))
+        non = by_speed(ok(select(rows, guideway__deflection_ratio=ratio, run__em_model="nonlinear")))
+        for v in sorted(set(lin) & set(non)):
+            pairs.append((non[v]["voltage_max_v"] / lin[v]["voltage_max_v"], non[v]["airgap_min_mm"], ratio, v))
+    if len(pairs) < 3:
+        return []
+    worst = max(pairs)
+    rho = rank_correlation([p[0] for p in pairs], [p[1] for p in pairs])
+    amplified = worst[0] >= 1.3 and rho < -0.5
+    return [
+        Finding(
+            "Fig. 9",
+            "responses are greatly amplified by the nonlinear force where the total gap gets small (conclusion 2)",
+            f"largest nonlinear / linear peak voltage = {worst[0]:.2f} (ratio {worst[2]}, {worst[3]:g} km/h, smallest gap "
+            f"{worst[1]:.2f} mm); rank correlation of that ratio with the smallest gap = {rho:.2f} over {len(pairs)} pairs",
+            "reproduced" if amplified else ("partly" if worst[0] >= 1.3 or rho < -0.5 else "not reproduced"),
+            "" if amplified else _reasons("roughness", "controller"),
+        )
+    ]
 
 
 def _series(rows: list[Row], metric: str, **where: Any) -> tuple[list[float], list[float]]:
@@ -629,6 +659,20 @@ def findings_stability(study: dict[str, Any] | None) -> list[Finding]:
     return out
 
 
+def grid_onsets(*grids: list[Row] | None) -> dict[tuple[int, float], str]:
+    """(ratio, z0) -> first diverging speed of the nonlinear runs of the full-length grids."""
+    groups: dict[tuple[int, float], list[Row]] = {}
+    for rows in grids:
+        for row in rows or []:
+            if row.get("em_model") == "nonlinear":
+                groups.setdefault((row["deflection_ratio"], row["z0_mm"]), []).append(row)
+    out = {}
+    for key, subset in groups.items():
+        onset = first_diverging_speed(subset)
+        out[key] = f"{onset:g}" if onset else f"none up to {max(r[SPEED] for r in subset):g}"
+    return out
+
+
 def _onset_text(case: Row) -> str:
     if case["result"] == "diverges":
         return f"diverges between {case['last_stable']:g} and {case['first_diverged']:g} km/h"
@@ -680,7 +724,7 @@ def _study_section(title: str, rows: list[Row] | None, manifest: Path, figure: s
 
 METRIC_COLUMNS = [
     ("status", "status"),
-    ("airgap_absmax_mm", "max gap [mm]"),
+    ("airgap_absmax_mm", "max |gap dev.| [mm]"),
     ("airgap_rms_mm", "RMS gap [mm]"),
     ("carbody_acc_max", "max car acc."),
     ("current_max_a", "max current [A]"),
@@ -739,11 +783,14 @@ def write_report(sweeps_dir: Path, out_dir: Path) -> Path:
     study = load_stability(sweeps_dir)
     findings += findings_stability(study)
     if study and study.get("cases"):
+        onsets = grid_onsets(load_rows(sweeps_dir, "fig9"), load_rows(sweeps_dir, "fig10_11"))
+        for case in study["cases"]:
+            case["grid_onset"] = onsets.get((case[RATIO], case[Z0]), "-")
         plot_stability(study["cases"], study["bisect"], out_dir / "stability.png")
         b = study["bisect"]
         sections.append(
             "## Stability map\n\n"
-            f"{study['description']} Engine `{study['engine']}`. Speeds scanned every {b['scan_step']:g} km/h from "
+            f"{study['description'].rstrip('.')}. Engine `{study['engine']}`. Speeds scanned every {b['scan_step']:g} km/h from "
             f"{b['low']:g} to {b['high']:g} km/h, then the first bracket bisected to {b['tolerance']:g} km/h; "
             f"runs of {_run_length(study)} m. Wall time {study.get('wall_time_s', 0):.0f} s.\n\n"
             "![stability](stability.png)\n\n"
@@ -757,6 +804,7 @@ def write_report(sweeps_dir: Path, out_dir: Path) -> Path:
                     ("first_diverged", "first diverged [km/h]"),
                     ("diverged_at_m", "at [m]"),
                     ("runs", "runs"),
+                    ("grid_onset", "first diverged on the 750 m grids [km/h]"),
                 ],
             )
             + "\n"
