@@ -106,6 +106,23 @@ class CoupledSystem:
             dy[L.girder_qd] = gw.modal_acceleration(q, qd, load, self.guideway).ravel()
         return dy, resp, dv, q
 
+    def support_crossings(self, t0: float, t1: float) -> np.ndarray:
+        """Sorted times in (t0, t1) [s] at which a magnet or sensor passes a span support.
+
+        The girder line has a slope kink at every hinged support, so the surface rate
+        seen by a moving point jumps there and the right-hand side is not smooth. A
+        fixed-step solver that steps across such an instant loses its order; the
+        monolithic RK4 engine splits its step there instead.
+        """
+        if not self.guideway.modes_active:
+            return np.empty(0)
+        L, v = self.guideway.span_length_m, self.speed_m_s
+        x0 = self.car_position(t0) + self._offsets
+        first = np.floor(x0 / L) + 1.0  # next support ahead of each point
+        t = t0 + (first * L - x0) / v
+        t = t[(t < t1) & (first >= 0) & (first <= self.guideway.n_spans)]
+        return np.unique(t)
+
     def rhs(self, t: float, y: np.ndarray) -> np.ndarray:
         return self.evaluate(t, y)[0]
 
