@@ -124,7 +124,8 @@ def plot_time_histories(sweeps_dir: Path, name: str, path: Path) -> list[Any] | 
     out = Path(sweeps_dir) / name
     try:
         results = [load_run_result(out, f"em_model-{em}") for em in ("linear", "nonlinear")]
-    except (OSError, ValueError, KeyError):
+    except (OSError, ValueError, KeyError) as exc:
+        print(f"report: no time histories for {name}: {type(exc).__name__}: {exc}")
         return None
     plot_timeseries(results, path, labels=["linear", "nonlinear"])
     return results
@@ -572,40 +573,81 @@ def findings_fig11(rows: list[Row] | None) -> list[Finding]:
     }
     z0s = sorted(diverged)
     removes = diverged[z0s[0]] > 0 and diverged[z0s[-1]] == 0
+    margin = {z: _smallest_total_gap(ok(select(rows, vehicle__z0_mm=z))) for z in z0s}
+    margin_grows = all(b > a for a, b in zip(margin.values(), list(margin.values())[1:]))
+    if removes:
+        verdict = "reproduced"
+    elif not any(diverged.values()):
+        verdict = "partly" if margin_grows else "not reproduced"
+    else:
+        verdict = "not reproduced"
     out.append(
         Finding(
             "Fig. 11",
             "a larger z0 removes the instability (conclusion 4: enlarge the nominal gap)",
-            "diverged runs per z0: " + ", ".join(f"{z:g} mm: {n}" for z, n in diverged.items()),
-            "reproduced" if removes else ("no divergence to remove" if not any(diverged.values()) else "not reproduced"),
-            "" if removes else _reasons("roughness", "controller"),
+            "diverged runs per z0: "
+            + ", ".join(f"{z:g} mm: {n}" for z, n in diverged.items())
+            + "; smallest total gap z0 + dz over the stable runs: "
+            + ", ".join(f"{z:g} mm: {m:.2f} mm" for z, m in margin.items()),
+            verdict,
+            ""
+            if removes
+            else "no run diverges at z0 = 8 mm here, so there is no instability to remove; the margin to the "
+            "rail grows with z0 instead; " + _reasons("roughness", "controller"),
         )
     )
     return out
 
 
+def _smallest_total_gap(rows: list[Row]) -> float:
+    """Smallest total gap z0 + dz [mm] over ``rows`` (nan if none)."""
+    values = [r["z0_mm"] + r["airgap_min_mm"] for r in rows if r.get("airgap_min_mm") is not None]
+    return min(values) if values else float("nan")
+
+
 def findings_roughness(rows: list[Row] | None) -> list[Finding]:
+    """Conclusions 1 and 3 from the KIMM01/02/03 sweep."""
     if not rows:
         return []
-    parts, amplified = [], []
+    pairs = []  # (profile, speed, linear row, nonlinear row)
     for profile in sorted({r["irregularity.profile"] for r in rows}):
         for v in sorted({r[SPEED] for r in rows}):
             pair = {r[EM]: r for r in select(rows, irregularity__profile=profile, run__speed_kmh=v)}
-            if len(pair) == 2 and pair["linear"]["status"] == "ok":
-                ratio = pair["nonlinear"]["voltage_max_v"] / pair["linear"]["voltage_max_v"]
-                amplified.append((profile, v, ratio, pair["nonlinear"]["status"]))
-                parts.append(f"{profile} {v:g} km/h: {ratio:.2f} ({pair['nonlinear']['status']})")
-    rising = [a[2] for a in amplified]
-    worse = len(amplified) > 1 and rank_correlation(list(range(len(rising))), rising) > 0
-    return [
+            if len(pair) == 2:
+                pairs.append((profile, v, pair["linear"], pair["nonlinear"]))
+    best = min(r["irregularity.profile"] for r in rows)  # KIMM01, the fair roughness
+    diffs = [
+        rel_diff(n[m], lin[m])
+        for profile, _v, lin, n in pairs
+        if profile == best and lin["status"] == n["status"] == "ok"
+        for _k, _l, m, _r in RESPONSES
+    ]
+    out = []
+    if diffs:
+        worst = max(diffs)
+        out.append(
+            Finding(
+                "Roughness",
+                "under good conditions (fair roughness) linear and nonlinear differ little (conclusion 1)",
+                f"{best}: largest relative difference of the peaks (gap, car body, current, voltage) = {worst:.1%}",
+                "reproduced" if worst < SMALL_DIFFERENCE else ("partly" if worst < 2 * SMALL_DIFFERENCE else "not reproduced"),
+                ""
+                if worst < SMALL_DIFFERENCE
+                else "the linear model gives the higher peak voltage here; " + _reasons("controller"),
+            )
+        )
+    split = [(p, v) for p, v, lin, n in pairs if lin["status"] == "ok" and n["status"] == "diverged"]
+    text = "; ".join(f"{p} {v:g} km/h: linear {lin['status']}, nonlinear {n['status']}" for p, v, lin, n in pairs)
+    out.append(
         Finding(
             "Roughness",
-            "nonlinear amplification grows as conditions get worse (conclusions 1-3)",
-            "nonlinear / linear peak voltage: " + "; ".join(parts),
-            "reproduced" if any(a[3] == "diverged" for a in amplified) else ("partly" if worse else "not reproduced"),
-            _reasons("roughness", "controller"),
+            "under bad conditions the nonlinear model can diverge while the linear one stays stable (conclusion 3)",
+            text,
+            "reproduced" if split else "not reproduced",
+            "" if split else _reasons("roughness", "controller"),
         )
-    ]
+    )
+    return out
 
 
 def load_stability(sweeps_dir: Path, name: str = "stability") -> dict[str, Any] | None:
@@ -616,24 +658,32 @@ def load_stability(sweeps_dir: Path, name: str = "stability") -> dict[str, Any] 
         return None
 
 
-def findings_stability(study: dict[str, Any] | None) -> list[Finding]:
+# the paper's reference onset per roughness: (ratio, claim, lowest and highest speed that agree)
+PAPER_ONSET = {
+    "kimm02": (2000, "ratio 2000, z0 = 8 mm: the nonlinear model diverges above ~300 km/h (Fig. 9)", 300.0, 400.0),
+    "kimm03": (3000, "ratio 3000, z0 = 8 mm: the nonlinear model diverges at 300 km/h (Fig. 8)", 0.0, 300.0),
+}
+
+
+def findings_stability(study: dict[str, Any] | None, label: str = "Stability") -> list[Finding]:
     if not study or not study.get("cases"):
-        return [Finding("Stability", "onset speed of divergence per ratio and z0", "-", "no data")]
+        return [Finding(label, "onset speed of divergence per ratio and z0", "-", "no data")]
     cases = study["cases"]
     onset = {(c[RATIO], c[Z0]): c for c in cases}
     out = []
-    at_2000 = [c for c in cases if c[RATIO] == 2000 and c[Z0] == min(x[Z0] for x in cases)]
-    if at_2000:
-        c = at_2000[0]
-        text = _onset_text(c)
-        good = c["result"] == "diverges" and c["first_diverged"] > 300
+    base = _study_base(study)
+    reference = PAPER_ONSET.get(base.profile_name if base else "")
+    z_min = min(x[Z0] for x in cases)
+    if reference and (reference[0], z_min) in onset:
+        c = onset[(reference[0], z_min)]
+        agrees = c["result"] == "diverges" and reference[2] < c["first_diverged"] <= reference[3] + study["bisect"]["tolerance"]
         out.append(
             Finding(
-                "Stability",
-                "ratio 2000, z0 = 8 mm: the nonlinear model diverges above ~300 km/h",
-                text,
-                "reproduced" if good and c["first_diverged"] <= 400 else ("partly" if good else "not reproduced"),
-                "" if good else _reasons("roughness", "controller", "geometry"),
+                label,
+                reference[1],
+                _onset_text(c),
+                "reproduced" if agrees else ("partly" if c["result"] in ("diverges", "diverges at low") else "not reproduced"),
+                "" if agrees else _reasons("roughness", "controller", "geometry"),
             )
         )
     high = study["bisect"]["high"]
@@ -646,7 +696,7 @@ def findings_stability(study: dict[str, Any] | None) -> list[Finding]:
         rising = all(b >= a for (_z, a), (_w, b) in zip(speeds, speeds[1:]))
         out.append(
             Finding(
-                "Stability",
+                label,
                 f"ratio {ratio}: a larger z0 raises (or removes) the onset of divergence",
                 "; ".join(f"z0 {z:g} mm: {_onset_text(onset[(ratio, z)])}" for z, _ in speeds),
                 "reproduced"
@@ -780,48 +830,60 @@ def write_report(sweeps_dir: Path, out_dir: Path) -> Path:
             + "\n"
         )
 
-    study = load_stability(sweeps_dir)
-    findings += findings_stability(study)
-    if study and study.get("cases"):
-        onsets = grid_onsets(load_rows(sweeps_dir, "fig9"), load_rows(sweeps_dir, "fig10_11"))
-        for case in study["cases"]:
-            case["grid_onset"] = onsets.get((case[RATIO], case[Z0]), "-")
-        plot_stability(study["cases"], study["bisect"], out_dir / "stability.png")
-        b = study["bisect"]
-        sections.append(
-            "## Stability map\n\n"
-            f"{study['description'].rstrip('.')}. Engine `{study['engine']}`. Speeds scanned every {b['scan_step']:g} km/h from "
-            f"{b['low']:g} to {b['high']:g} km/h, then the first bracket bisected to {b['tolerance']:g} km/h; "
-            f"runs of {_run_length(study)} m. Wall time {study.get('wall_time_s', 0):.0f} s.\n\n"
-            "![stability](stability.png)\n\n"
-            + _table(
-                study["cases"],
-                [
-                    (RATIO, "ratio"),
-                    (Z0, "z0 [mm]"),
-                    ("result", "result"),
-                    ("last_stable", "last stable [km/h]"),
-                    ("first_diverged", "first diverged [km/h]"),
-                    ("diverged_at_m", "at [m]"),
-                    ("runs", "runs"),
-                    ("grid_onset", "first diverged on the 750 m grids [km/h]"),
-                ],
-            )
-            + "\n"
-        )
+    for folder in sorted(p.parent for p in sweeps_dir.glob("*/stability.json")):
+        findings_part, section = _stability_section(sweeps_dir, folder.name, out_dir)
+        findings += findings_part
+        sections.append(section)
+    if not list(sweeps_dir.glob("*/stability.json")):
+        findings += findings_stability(None)
 
     path = out_dir / "report.md"
     path.write_text(_report_text(findings, sections))
     return path
 
 
-def _run_length(study: dict[str, Any]) -> str:
+def _stability_section(sweeps_dir: Path, name: str, out_dir: Path) -> tuple[list[Finding], str]:
+    """Findings, figure and Markdown section of one stability study."""
+    study = load_stability(sweeps_dir, name)
+    label = "Stability" + (f" ({name.removeprefix('stability_')})" if name != "stability" else "")
+    findings = findings_stability(study, label)
+    if not study or not study.get("cases"):
+        return findings, f"## {label}\n\nNo cases in `{name}/stability.json`.\n\n"
+    base = _study_base(study)
+    onsets = grid_onsets(load_rows(sweeps_dir, "fig9"), load_rows(sweeps_dir, "fig10_11"))
+    for case in study["cases"]:  # the full-length grids are KIMM02
+        case["grid_onset"] = onsets.get((case[RATIO], case[Z0]), "-") if base and base.profile_name == "kimm02" else "-"
+    plot_stability(study["cases"], study["bisect"], out_dir / f"{name}.png")
+    b = study["bisect"]
+    run_length = f"{base.run_length_m:g}" if base else "?"
+    text = (
+        f"## {label} map\n\n"
+        f"{study['description'].rstrip('.')}. Engine `{study['engine']}`. Speeds scanned every {b['scan_step']:g} km/h from "
+        f"{b['low']:g} to {b['high']:g} km/h, then the first bracket bisected to {b['tolerance']:g} km/h; "
+        f"runs of {run_length} m. Wall time {study.get('wall_time_s', 0):.0f} s.\n\n"
+        f"![{label}]({name}.png)\n\n"
+    )
+    columns = [
+        (RATIO, "ratio"),
+        (Z0, "z0 [mm]"),
+        ("result", "result"),
+        ("last_stable", "last stable [km/h]"),
+        ("first_diverged", "first diverged [km/h]"),
+        ("diverged_at_m", "at [m]"),
+        ("runs", "runs"),
+        ("grid_onset", "first diverged on the 750 m grids [km/h]"),
+    ]
+    return findings, text + _table(study["cases"], columns) + "\n"
+
+
+def _study_base(study: dict[str, Any]):
+    """The base Scenario of a stability study (None when its file is gone)."""
     try:
         from orchestrator.sweep import load_sweep
 
-        return f"{load_sweep(study['source']).base.run_length_m:g}"
-    except Exception:  # noqa: BLE001 - only a label
-        return "?"
+        return load_sweep(study["source"]).base
+    except Exception:  # noqa: BLE001 - only labels depend on it
+        return None
 
 
 def _report_text(findings: list[Finding], sections: list[str]) -> str:

@@ -549,6 +549,15 @@ def read_sweep_csv(path: Path) -> list[dict[str, Any]]:
         return [{k: parse(v) for k, v in row.items()} for row in csv.DictReader(f)]
 
 
+def known_values(values: dict[str, Any]) -> dict[str, Any]:
+    """Stored scenario values without the keys the current schema no longer has (older runs)."""
+    out: dict[str, Any] = {k: v for k, v in values.items() if not isinstance(v, dict)}
+    for section, table in values.items():
+        if isinstance(table, dict) and section in SCHEMA:
+            out[section] = {k: v for k, v in table.items() if k in SCHEMA[section]}
+    return out
+
+
 def load_run_result(out_dir: Path, run_id: str):
     """The :class:`~orchestrator.results.RunResult` of a run whose time series was kept."""
     from orchestrator.results import Divergence, RunResult
@@ -556,7 +565,7 @@ def load_run_result(out_dir: Path, run_id: str):
     folder = run_dir(out_dir, run_id)
     summary = json.loads((folder / SUMMARY_FILE).read_text())
     stored = json.loads((folder / SCENARIO_FILE).read_text())
-    scenario = Scenario.from_dict(stored["values"], name=stored["name"], base_dir=Path(stored.get("base_dir", ".")))
+    scenario = Scenario.from_dict(known_values(stored["values"]), name=stored["name"], base_dir=Path(stored.get("base_dir", ".")))
     with np.load(folder / TIMESERIES_FILE) as data:
         time_s = data["time"]
         channels = {k: data[k] for k in data.files if k != "time"}

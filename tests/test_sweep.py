@@ -72,11 +72,11 @@ def test_bad_sweeps_name_the_key_and_value(tmp_path: Path, data: dict, words: li
         assert word in str(info.value)
 
 
-@pytest.mark.parametrize("name", ["fig7", "fig8", "fig9", "fig10_11", "roughness", "stability"])
+@pytest.mark.parametrize("name", ["fig7", "fig8", "fig9", "fig10_11", "roughness", "stability", "stability_kimm03"])
 def test_shipped_sweep_files_are_valid(name: str) -> None:
     sweep = load_sweep(REPO / "scenarios" / "sweeps" / f"{name}.toml")
     specs = expand_runs(sweep, ENGINE)
-    expected = {"fig7": 2, "fig8": 2, "fig9": 56, "fig10_11": 56, "roughness": 12, "stability": 8}
+    expected = {"fig7": 2, "fig8": 2, "fig9": 56, "fig10_11": 56, "roughness": 12, "stability": 8, "stability_kimm03": 8}
     assert len(specs) == expected[name]
 
 
