@@ -17,18 +17,50 @@ from orchestrator.scenario import Scenario, ScenarioError, load_scenario
 DEFAULT_SCENARIO = Path("scenarios") / "fig7_kimm02_300kmh.toml"
 
 
-def _load(path: str, em: str | None) -> Scenario:
+def _load(path: str, em: str | None, args: argparse.Namespace | None = None) -> Scenario:
+    """The scenario file with the command line's overrides applied (and validated)."""
     scenario = load_scenario(path)
     if em is not None:
         scenario = scenario.with_values(run={"em_model": em})
+    cosim = {}
+    for option, key in (("scheme", "scheme"), ("macro_step", "macro_step_s"), ("iterations", "iterations")):
+        value = getattr(args, option, None) if args is not None else None
+        if value is not None:
+            cosim[key] = value
+    if cosim:
+        scenario = scenario.with_values(cosim=cosim)
     return scenario
+
+
+def _add_cosim_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scheme", choices=["jacobi", "gauss-seidel"], help="co-simulation coupling scheme")
+    parser.add_argument("--macro-step", type=float, help="co-simulation macro step [s] (default 0.001)")
+    parser.add_argument("--iterations", type=int, help="corrector passes per macro step with state rollback (default 0)")
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from orchestrator.compare import write_compare
+
+    scenario = _load(args.scenario, args.em, args)
+    out = Path(args.out) if args.out else Path("results") / f"{scenario.name}_compare"
+    print(f"maglev: {scenario.name}: co-simulation against the monolithic reference", file=sys.stderr)
+    progress = False if args.quiet else None
+    mono = engines.run(scenario, "monolithic", progress=progress)
+    cosim = engines.run(scenario, "cosim", progress=progress)
+    report = write_compare(cosim, mono, out)
+    print(f"  largest difference relative to the reference's peak ({cosim.engine} vs {mono.engine}):")
+    for key, value in report["largest_difference_rel_peak"].items():
+        print(f"  {key:16s} {'n/a' if value is None else f'{100 * value:.3f} %'}")
+    print(f"  wall time: {mono.wall_time_s:.1f} s monolithic, {cosim.wall_time_s:.1f} s co-simulation")
+    print(f"  results in {out}/ (compare.json, compare.png)")
+    return EXIT_OK if mono.status == cosim.status == "ok" else EXIT_DIVERGED
 
 
 def cmd_run(args: argparse.Namespace) -> int:
     engine = args.engine or engines.default_engine()
     if engine not in engines.available():
         raise ScenarioError(f"--engine {engine!r} is not available; choose one of {sorted(engines.available())}")
-    scenario = _load(args.scenario, args.em)
+    scenario = _load(args.scenario, args.em, args)
     out = Path(args.out) if args.out else Path("results") / scenario.name
     print(
         f"maglev: {scenario.name} ({engine}, {scenario.em_model}): {scenario.values['run']['speed_kmh']:g} km/h, "
@@ -76,7 +108,16 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--em", choices=["linear", "nonlinear"], help="override the scenario's magnet model")
     run.add_argument("--out", help="output folder (default results/<scenario name>)")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_cosim_options(run)
     run.set_defaults(func=cmd_run)
+
+    compare = sub.add_parser("compare", help="run co-simulation and monolithic engines; write compare.json and compare.png")
+    compare.add_argument("scenario", nargs="?", default=str(DEFAULT_SCENARIO), help="scenario TOML file")
+    compare.add_argument("--em", choices=["linear", "nonlinear"], help="override the scenario's magnet model")
+    compare.add_argument("--out", help="output folder (default results/<scenario name>_compare)")
+    compare.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_cosim_options(compare)
+    compare.set_defaults(func=cmd_compare)
 
     from orchestrator import report, sweep  # the parametric studies (issue 5)
 
@@ -97,6 +138,9 @@ def main(argv: list[str] | None = None) -> int:
     except ScenarioError as exc:
         print(f"maglev: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except RuntimeError as exc:  # an FMU that failed during the run (master.FmuFailure) and the like
+        print(f"maglev: error: {exc}", file=sys.stderr)
+        return EXIT_ERROR
     except KeyboardInterrupt:
         print("maglev: interrupted", file=sys.stderr)
         return 130

@@ -93,7 +93,7 @@ SCHEMA: dict[str, dict[str, tuple[type | tuple[type, ...], Any, Check | None, st
         "macro_step_s": (float, 0.001, lambda v: 0 < v <= 0.01, "a macro step in (0, 0.01] s"),
         "scheme": (str, "gauss-seidel", lambda v: v in ("jacobi", "gauss-seidel"), "'jacobi' or 'gauss-seidel'"),
         "controller_fmu": (str, None, None, "a path to a controller FMU, relative to the scenario"),
-        "substeps": (int, 1, lambda v: 1 <= v <= 1000, "a whole number of sub-steps in 1..1000"),
+        "iterations": (int, 0, lambda v: 0 <= v <= 10, "a whole number of corrector passes in 0..10 (0 = none)"),
     },
 }
 

@@ -138,6 +138,7 @@ class MaglevVehicle(Fmi2Slave):
 
     def _register_inputs(self) -> None:
         self._add_input_array("voltage", "voltage", N_CIR, "V", "voltage deviation applied to circuit")
+        self._add_input_array("voltage_rate", "voltage_rate", N_CIR, "V/s", "rate of voltage through the step, 0 = hold")
         self._add_input_array("w_magnet", "w_magnet", N_MAG, "m", "guideway surface displacement under magnet, down +")
         self._add_input_array("wdot_magnet", "wdot_magnet", N_MAG, "m/s", "rate of w_magnet seen by the moving magnet")
         self._add_input_array("w_sensor", "w_sensor", N_CIR, "m", "guideway surface displacement under sensor, down +")
@@ -257,7 +258,7 @@ class MaglevVehicle(Fmi2Slave):
         return vehicle_dependencies(model.VehicleParams())
 
 
-INPUT_ARRAYS = ("voltage", "w_magnet", "wdot_magnet", "w_sensor", "wdot_sensor")
+INPUT_ARRAYS = ("voltage", "voltage_rate", "w_magnet", "wdot_magnet", "w_sensor", "wdot_sensor")
 
 
 def build_params(par: dict[str, Any]) -> model.VehicleParams:

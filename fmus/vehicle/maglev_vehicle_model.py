@@ -301,6 +301,7 @@ class VehicleInputs:
     """
 
     voltage: np.ndarray = field(default_factory=lambda: np.zeros(N_CIRCUITS))
+    voltage_rate: np.ndarray = field(default_factory=lambda: np.zeros(N_CIRCUITS))  # V/s, 0 = hold
     w_magnet: np.ndarray = field(default_factory=lambda: np.zeros(N_MAGNETS))
     wdot_magnet: np.ndarray = field(default_factory=lambda: np.zeros(N_MAGNETS))
     w_sensor: np.ndarray = field(default_factory=lambda: np.zeros(N_CIRCUITS))
@@ -310,14 +311,15 @@ class VehicleInputs:
 def advance(y: np.ndarray, u: VehicleInputs, dt: float, p: VehicleParams, n_substeps: int = 1) -> np.ndarray:
     """Integrate the vehicle alone over ``dt`` [s] with RK4 sub-steps.
 
-    Voltages are held; the surface is extrapolated linearly with its rate. Returns the
-    new state (a new array).
+    Voltages and the surface follow straight lines through the step: ``voltage +
+    voltage_rate*tau`` and ``w + wdot*tau`` (rates 0 hold the value). Returns the new
+    state (a new array).
     """
     h = dt / n_substeps
 
     def rhs(yy: np.ndarray, tau: float) -> np.ndarray:
         r = respond(yy, u.w_magnet + u.wdot_magnet * tau, u.w_sensor + u.wdot_sensor * tau, u.wdot_sensor, p)
-        return derivatives(yy, r, u.voltage, p)
+        return derivatives(yy, r, u.voltage + u.voltage_rate * tau, p)
 
     y = np.array(y, dtype=float)
     for n in range(n_substeps):

@@ -1,0 +1,612 @@
+"""The co-simulation master: the three FMUs run together with fmpy at fixed macro steps.
+
+A :class:`SystemDescription` says which FMU plays which part, with which parameters, and
+how outputs connect to inputs by variable name. The master
+
+1. loads every FMU with fmpy's ``FMU2Slave`` and checks every connection against the
+   model descriptions (name, type, causality) before anything runs;
+2. orders the exchange at a communication point from the FMUs' declared output
+   dependencies (``ModelStructure``), so that every output is read only after the inputs
+   it depends on directly have been set (this system has no algebraic loop; a loop is
+   reported as an error);
+3. steps all units with one of two schemes:
+
+   * ``jacobi``: every unit steps from the same consistent point, with the inputs it got
+     there (and the rates exchanged with them: the vehicle extrapolates the surface with
+     ``wdot``, the guideway the force with ``force_rate``);
+   * ``gauss-seidel``: the units step one after the other (guideway, vehicle, controller);
+     a unit that steps after its source receives, for every input that has a rate input,
+     the secant rate ``(u(t+h) - u(t)) / h`` of its source's new output, so it follows the
+     source's actual path through the step instead of an extrapolation.
+
+   Optionally ``iterations`` corrector passes roll every unit back to ``t`` (FMU state
+   get/set) and repeat the step with the secant rates of *all* coupling signals from the
+   previous pass (a fixed-point iteration on the coupling).
+
+Divergence (a unit that discards a step, a magnet on the rail, a non-finite value) stops
+the run with status "diverged"; the data up to that point is kept.
+"""
+
+from __future__ import annotations
+
+import time as _time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from orchestrator.coupled import Sample
+from orchestrator.results import Divergence, Recorder, RunResult, find_divergence
+from orchestrator.scenario import Scenario, ScenarioError
+
+SCHEMES = ("jacobi", "gauss-seidel")
+N_MAGNETS, N_CIRCUITS, N_BOGIES = 16, 8, 4
+
+
+class CosimError(ScenarioError):
+    """A missing or incompatible FMU or connection; the message names the FMU and the variable."""
+
+
+class FmuFailure(RuntimeError):
+    """An FMU that reported an error or fatal status during the run; the message names it."""
+
+
+# --- the system description -------------------------------------------------------------
+@dataclass(frozen=True)
+class Connection:
+    """``src_unit.src_var`` (an output) feeds ``dst_unit.dst_var`` (an input).
+
+    ``rate``, if given, names the input of ``dst_unit`` that takes the time rate of this
+    signal (e.g. ``wdot_magnet[3]`` for ``w_magnet[3]``); the Gauss-Seidel scheme and the
+    corrector passes set it to the secant rate of the source over the step.
+    ``rate_src`` names the source's own output for that rate, exchanged at communication
+    points (``None``: the rate input is left at 0 by Jacobi, i.e. the signal is held).
+    """
+
+    src_unit: str
+    src_var: str
+    dst_unit: str
+    dst_var: str
+    rate: str | None = None
+    rate_src: str | None = None
+
+
+@dataclass
+class UnitSpec:
+    path: Path
+    parameters: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class SystemDescription:
+    """Which FMU is which unit, their parameters and the connections between them."""
+
+    units: dict[str, UnitSpec]
+    connections: list[Connection]
+    step_order: list[str]  # order in which Gauss-Seidel steps the units
+
+
+def _array(name: str, n: int) -> list[str]:
+    return [f"{name}[{i + 1}]" for i in range(n)]
+
+
+def default_connections(controller_rates: bool = True) -> list[Connection]:
+    """The wiring of docs/interface.md: surface -> vehicle -> controller -> vehicle -> guideway."""
+    conns: list[Connection] = []
+    for name, rate, n in (("w_magnet", "wdot_magnet", N_MAGNETS), ("w_sensor", "wdot_sensor", N_CIRCUITS)):
+        for v, r in zip(_array(name, n), _array(rate, n)):
+            conns.append(Connection("guideway", v, "vehicle", v, rate=r, rate_src=r))
+    for v, r in zip(_array("force", N_MAGNETS), _array("force_rate", N_MAGNETS)):
+        conns.append(Connection("vehicle", v, "guideway", v, rate=r, rate_src=r))
+    for i in range(N_CIRCUITS):
+        acc, gap = f"acc[{i + 1}]", f"gap[{i + 1}]"
+        if controller_rates:
+            conns.append(Connection("vehicle", acc, "controller", acc, rate=f"acc_rate[{i + 1}]"))
+            conns.append(Connection("vehicle", gap, "controller", gap, rate=f"gap_rate[{i + 1}]", rate_src=f"gap_rate[{i + 1}]"))
+        else:
+            conns.append(Connection("vehicle", acc, "controller", acc))
+            conns.append(Connection("vehicle", gap, "controller", gap))
+        conns.append(Connection("controller", f"voltage[{i + 1}]", "vehicle", f"voltage[{i + 1}]", rate=f"voltage_rate[{i + 1}]"))
+    return conns
+
+
+def scenario_parameters(scenario: Scenario) -> dict[str, dict[str, Any]]:
+    """FMU parameter values of each unit for a scenario (names of docs/interface.md)."""
+    vp, gp, cp = scenario.vehicle_params(), scenario.guideway_params(), scenario.controller_params()
+    irr = scenario.values["irregularity"]
+    m = vp.matrices
+    # the vehicle integrates with sub-steps no longer than the scenario's time step
+    max_substep = scenario.time_step_s
+    vehicle = {
+        "car_mass": vp.car_mass_kg,
+        "car_pitch_inertia": vp.car_pitch_inertia_kgm2,
+        "bogie_mass": vp.bogie_mass_kg,
+        "bogie_pitch_inertia": vp.bogie_pitch_inertia_kgm2,
+        "spring_stiffness": vp.spring_stiffness_n_m,
+        "spring_damping": vp.spring_damping_ns_m,
+        "coil_turns": vp.coil_turns,
+        "pole_area": vp.pole_area_m2,
+        "i0": vp.nominal_current_a,
+        "z0": vp.nominal_gap_m,
+        "R": vp.resistance_ohm,
+        "em_model": vp.em_model,
+        "speed": scenario.speed_m_s,
+        "x_car0": scenario.start_x_m,
+        "max_substep": max_substep,
+    }
+    if irr["file"] is not None:
+        profile, scale = str(scenario.resolve(irr["file"]).resolve()), irr["scale"]
+    else:
+        profile, scale = irr["profile"].upper() if irr["profile"].lower() != "none" else "none", irr["scale"]
+    guideway = {
+        "span_length": gp.span_length_m,
+        "n_spans": gp.n_spans,
+        "n_modes": gp.n_modes,
+        "mass_per_length": gp.mass_per_length_kg_m,
+        "first_frequency": gp.first_frequency_hz,
+        "deflection_ratio": 0,
+        "damping_ratio": gp.damping_ratio,
+        "rigid": gp.rigid,
+        "monitor_span": gp.monitor_span + 1,
+        "profile": profile,
+        "profile_scale": scale,
+        "fade_in_length": irr["fade_in_m"],
+        "speed": scenario.speed_m_s,
+        "x_car0": scenario.start_x_m,
+        "max_substep": max_substep,
+    }
+    guideway.update({f"x_magnet_rel[{k + 1}]": float(x) for k, x in enumerate(m.magnet_x_m)})
+    guideway.update({f"x_sensor_rel[{c + 1}]": float(x) for c, x in enumerate(m.sensor_x_m)})
+    controller = dict(cp.__dict__)
+    return {"vehicle": vehicle, "guideway": guideway, "controller": controller}
+
+
+def system_for_scenario(scenario: Scenario, fmu_dir: Path | None = None) -> SystemDescription:
+    """The standard system: our three FMUs (built on first use), or a user's controller
+    FMU named in ``[cosim] controller_fmu`` (its parameters are left at their defaults)."""
+    from fmus.build import ensure_fmus
+
+    paths = ensure_fmus(fmu_dir)
+    params = scenario_parameters(scenario)
+    user_controller = scenario.values["cosim"]["controller_fmu"]
+    controller_path = paths["controller"]
+    if user_controller is not None:
+        controller_path = scenario.resolve(user_controller)
+        if not controller_path.is_file():
+            raise CosimError(f"[cosim] controller_fmu = {user_controller!r}: no such FMU file ({controller_path})")
+        params["controller"] = {}
+    units = {
+        "guideway": UnitSpec(paths["guideway"], params["guideway"]),
+        "vehicle": UnitSpec(paths["vehicle"], params["vehicle"]),
+        "controller": UnitSpec(controller_path, params["controller"]),
+    }
+    return SystemDescription(units=units, connections=default_connections(), step_order=["guideway", "vehicle", "controller"])
+
+
+# --- one FMU instance -------------------------------------------------------------------
+class FmuUnit:
+    """An FMU instance addressed by variable names (a thin layer over fmpy's FMU2Slave)."""
+
+    def __init__(self, name: str, spec: UnitSpec) -> None:
+        from fmpy import extract, read_model_description
+
+        self.name = name
+        self.path = Path(spec.path)
+        if not self.path.is_file():
+            raise CosimError(f"{name}: FMU file {str(self.path)!r} does not exist")
+        try:
+            self.md = read_model_description(str(self.path))
+        except Exception as exc:  # noqa: BLE001 - any unreadable FMU is a user error here
+            raise CosimError(f"{name}: {self.path.name} is not a readable FMU: {exc}") from None
+        if self.md.fmiVersion != "2.0" or self.md.coSimulation is None:
+            raise CosimError(f"{name}: {self.path.name} must be an FMI 2.0 co-simulation FMU (got FMI {self.md.fmiVersion})")
+        self.variables = {v.name: v for v in self.md.modelVariables}
+        self.unzipdir = extract(str(self.path))
+        self.slave = None
+        self.running = False  # set once initialisation is over
+        self.failed = False  # an FMI call returned error or fatal
+        self.parameters = spec.parameters
+
+    # interface checks ------------------------------------------------------------------
+    def require(self, var: str, causality: str, what: str) -> Any:
+        v = self.variables.get(var)
+        if v is None:
+            raise CosimError(f"{self.name} ({self.path.name}): has no variable {var!r}, needed as {causality} for {what}")
+        if v.causality != causality:
+            raise CosimError(
+                f"{self.name} ({self.path.name}): variable {var!r} has causality {v.causality!r}, needed {causality!r} for {what}"
+            )
+        if v.type != "Real":
+            raise CosimError(f"{self.name} ({self.path.name}): variable {var!r} is {v.type}, needed Real for {what}")
+        return v
+
+    def has(self, var: str, causality: str) -> bool:
+        v = self.variables.get(var)
+        return v is not None and v.causality == causality and v.type == "Real"
+
+    def direct_dependencies(self) -> dict[str, set[str] | None]:
+        """Output name -> names of inputs it depends on directly (None = all inputs)."""
+        deps: dict[str, set[str] | None] = {}
+        for unknown in self.md.outputs:
+            d = unknown.dependencies
+            deps[unknown.variable.name] = None if d is None else {v.name for v in d if v.causality == "input"}
+        return deps
+
+    # life cycle --------------------------------------------------------------------------
+    def start(self, t0: float) -> None:
+        from fmpy.fmi2 import FMU2Slave
+
+        cs = self.md.coSimulation
+        self.slave = FMU2Slave(
+            guid=self.md.guid, unzipDirectory=self.unzipdir, modelIdentifier=cs.modelIdentifier, instanceName=self.name
+        )
+        self.call("instantiate", loggingOn=False, callbacks=None)
+        self.call("setupExperiment", startTime=t0)
+        self.call("enterInitializationMode")
+        for key, value in self.parameters.items():
+            if key not in self.variables:
+                raise CosimError(f"{self.name} ({self.path.name}): has no parameter {key!r} (value {value!r})")
+            self.set_value(key, value)
+        self.call("exitInitializationMode")
+        self.can_roll_back = bool(cs.canGetAndSetFMUstate)
+        self.running = True
+
+    def call(self, method: str, *args: Any, **kwargs: Any) -> Any:
+        """Call an FMI function; a failure during set-up is a configuration error, later a
+        run-time failure of the FMU."""
+        from fmpy.fmi1 import FMICallException
+
+        try:
+            return getattr(self.slave, method)(*args, **kwargs)
+        except FMICallException as exc:
+            self.failed = True
+            message = f"{self.name} ({self.path.name}): {method} failed: {exc}"
+            raise (FmuFailure(message) if self.running else CosimError(message)) from None
+
+    def set_value(self, name: str, value: Any) -> None:
+        v = self.variables[name]
+        vr = [v.valueReference]
+        if v.type == "Real":
+            self.call("setReal", vr, [float(value)])
+        elif v.type in ("Integer", "Enumeration"):
+            self.call("setInteger", vr, [int(value)])
+        elif v.type == "Boolean":
+            self.call("setBoolean", vr, [bool(value)])
+        else:
+            self.call("setString", vr, [str(value)])
+
+    def refs(self, names: list[str]) -> list[int]:
+        return [self.variables[n].valueReference for n in names]
+
+    def get(self, refs: list[int]) -> np.ndarray:
+        return np.asarray(self.call("getReal", refs), dtype=float)
+
+    def set(self, refs: list[int], values: np.ndarray) -> None:
+        self.call("setReal", refs, [float(x) for x in values])
+
+    def do_step(self, t: float, h: float) -> bool:
+        """True if the step was taken; False if the FMU discarded it (e.g. contact)."""
+        from fmpy.fmi1 import FMICallException
+        from fmpy.fmi2 import fmi2Discard
+
+        try:
+            self.slave.doStep(currentCommunicationPoint=t, communicationStepSize=h)
+        except FMICallException as exc:
+            if getattr(exc, "status", None) == fmi2Discard:
+                return False
+            self.failed = True
+            raise FmuFailure(f"{self.name} ({self.path.name}): doStep at t = {t:.6f} s failed: {exc}") from None
+        return True
+
+    def get_state(self) -> Any:
+        return self.call("getFMUstate")
+
+    def set_state(self, state: Any) -> None:
+        self.call("setFMUstate", state)
+
+    def free(self) -> None:
+        """Terminate and free the instance, but keep its shared library loaded.
+
+        pythonfmu binaries run Python code inside this interpreter; unloading the library
+        (fmpy's freeInstance does) while Python objects it created are still alive, e.g. the
+        traceback of an FMU that failed, crashes the process at the next garbage collection.
+        """
+        if self.slave is None:
+            return
+        # FMI 2.0: after an error or fatal status no further call is allowed; pythonfmu's
+        # freeInstance on such an instance corrupts the interpreter's heap. Leak it instead.
+        if not self.failed:
+            for call in (self.slave.terminate, lambda: self.slave.fmi2FreeInstance(self.slave.component)):
+                try:
+                    call()
+                except Exception:  # noqa: BLE001 - best effort while shutting down
+                    pass
+        self.slave = None
+
+
+# --- exchange plan ----------------------------------------------------------------------
+@dataclass
+class Transfer:
+    """A batch of connections from one unit to another, moved with one get and one set."""
+
+    src: str
+    dst: str
+    src_refs: list[int]
+    dst_refs: list[int]
+    rate_src_refs: list[int]  # source rate outputs (for connections that have one)
+    rate_dst_refs: list[int]  # matching destination rate inputs
+    rate_index: list[int]  # index into src_refs of the connections with a rate input
+    secant_dst_refs: list[int]  # rate inputs of every connection that has one
+
+
+def exchange_plan(units: dict[str, FmuUnit], connections: list[Connection]) -> list[Transfer]:
+    """Order the connections so that each output is read after the inputs it depends on
+    directly have been set, then batch consecutive ones between the same two units."""
+    deps = {name: u.direct_dependencies() for name, u in units.items()}
+    feeding: dict[tuple[str, str], int] = {(c.dst_unit, c.dst_var): i for i, c in enumerate(connections)}
+    level: dict[int, int] = {}
+
+    def level_of(i: int, path: tuple[int, ...] = ()) -> int:
+        if i in level:
+            return level[i]
+        if i in path:
+            loop = " -> ".join(f"{connections[j].src_unit}.{connections[j].src_var}" for j in (*path, i))
+            raise CosimError(f"algebraic loop between FMUs: {loop}")
+        c = connections[i]
+        inputs: set[str] = set()
+        for out in (c.src_var, c.rate_src):  # the transfer moves the rate output too
+            if out is None:
+                continue
+            d = deps[c.src_unit].get(out)
+            if d is None:  # undeclared: depends on every input of the source
+                d = {n for n, v in units[c.src_unit].variables.items() if v.causality == "input"}
+            inputs |= d
+        before = [feeding[(c.src_unit, n)] for n in inputs if (c.src_unit, n) in feeding]
+        level[i] = 1 + max((level_of(j, (*path, i)) for j in before), default=-1)
+        return level[i]
+
+    groups: dict[tuple[int, str, str], list[Connection]] = {}
+    for i, c in enumerate(connections):
+        groups.setdefault((level_of(i), c.src_unit, c.dst_unit), []).append(c)
+    plan = []
+    for (_lvl, src, dst), conns in sorted(groups.items(), key=lambda kv: kv[0][0]):
+        s, d = units[src], units[dst]
+        with_rate = [(k, c) for k, c in enumerate(conns) if c.rate is not None]
+        with_rate_src = [(k, c) for k, c in with_rate if c.rate_src is not None]
+        plan.append(
+            Transfer(
+                src=src,
+                dst=dst,
+                src_refs=s.refs([c.src_var for c in conns]),
+                dst_refs=d.refs([c.dst_var for c in conns]),
+                rate_src_refs=s.refs([c.rate_src for _, c in with_rate_src]),
+                rate_dst_refs=d.refs([c.rate for _, c in with_rate_src]),
+                rate_index=[k for k, _ in with_rate],
+                secant_dst_refs=d.refs([c.rate for _, c in with_rate]),
+            )
+        )
+    return plan
+
+
+def check_connections(units: dict[str, FmuUnit], connections: list[Connection]) -> list[Connection]:
+    """Check every connection against the model descriptions; drop optional rate links
+    the destination does not offer (a user's controller need not take rates)."""
+    checked = []
+    for c in connections:
+        for unit in (c.src_unit, c.dst_unit):
+            if unit not in units:
+                raise CosimError(f"connection {c.src_unit}.{c.src_var} -> {c.dst_unit}.{c.dst_var}: no unit named {unit!r}")
+        what = f"connection {c.src_unit}.{c.src_var} -> {c.dst_unit}.{c.dst_var}"
+        units[c.src_unit].require(c.src_var, "output", what)
+        units[c.dst_unit].require(c.dst_var, "input", what)
+        rate = c.rate if c.rate and units[c.dst_unit].has(c.rate, "input") else None
+        rate_src = c.rate_src if rate and c.rate_src and units[c.src_unit].has(c.rate_src, "output") else None
+        checked.append(Connection(c.src_unit, c.src_var, c.dst_unit, c.dst_var, rate, rate_src))
+    return checked
+
+
+# --- the master -----------------------------------------------------------------------------
+VEHICLE_CHANNELS = {
+    "airgap": _array("airgap", N_MAGNETS),
+    "force": _array("force", N_MAGNETS),
+    "sensor_gap": _array("gap", N_CIRCUITS),
+    "sensor_acc": _array("acc", N_CIRCUITS),
+    "carbody_acc": ["carbody_acc"],
+    "carbody_pitch_acc": ["carbody_pitch_acc"],
+    "bogie_acc": _array("bogie_acc", N_BOGIES),
+    "current": _array("current", N_CIRCUITS),
+}
+
+
+class CoSimulation:
+    """Runs a :class:`SystemDescription` with fixed macro steps."""
+
+    def __init__(self, system: SystemDescription, scheme: str = "gauss-seidel", iterations: int = 0) -> None:
+        if scheme not in SCHEMES:
+            raise CosimError(f"[cosim] scheme = {scheme!r}: allowed: {list(SCHEMES)}")
+        self.system = system
+        self.scheme = scheme
+        self.iterations = iterations
+        self.units: dict[str, FmuUnit] = {}
+        try:
+            for name, spec in system.units.items():
+                self.units[name] = FmuUnit(name, spec)
+            self.connections = check_connections(self.units, system.connections)
+            self.plan = exchange_plan(self.units, self.connections)
+        except Exception:
+            self.free()
+            raise
+        v, g = self.units["vehicle"], self.units["guideway"]
+        self._vehicle_refs = {k: v.refs(names) for k, names in VEHICLE_CHANNELS.items()}
+        self._voltage_refs = self.units["controller"].refs(_array("voltage", N_CIRCUITS))
+        self._girder_refs = g.refs(["deflection_mid", "moment_mid"])
+        self.t = 0.0
+
+    def start(self, t0: float = 0.0) -> None:
+        for unit in self.units.values():
+            unit.start(t0)
+        if self.iterations and not all(u.can_roll_back for u in self.units.values()):
+            names = [n for n, u in self.units.items() if not u.can_roll_back]
+            raise CosimError(f"[cosim] iterations need FMU state get/set, which {names} do not support")
+        self.t = t0
+
+    def free(self) -> None:
+        for unit in self.units.values():
+            unit.free()
+
+    # exchange ------------------------------------------------------------------------------
+    def exchange(self) -> dict[int, np.ndarray]:
+        """Move values along the plan at the current time (the consistent point); returns
+        what each transfer moved."""
+        moved = {}
+        for n, tr in enumerate(self.plan):
+            src, dst = self.units[tr.src], self.units[tr.dst]
+            values = src.get(tr.src_refs)
+            dst.set(tr.dst_refs, values)
+            if tr.rate_src_refs:
+                dst.set(tr.rate_dst_refs, src.get(tr.rate_src_refs))
+            elif tr.secant_dst_refs:
+                dst.set(tr.secant_dst_refs, np.zeros(len(tr.secant_dst_refs)))
+            moved[n] = values
+        self._last_exchange = moved
+        return moved
+
+    def _set_secant_rates(
+        self, start_values: dict[int, np.ndarray], end_values: dict[int, np.ndarray], h: float, dst: str | None
+    ) -> None:
+        for n, tr in enumerate(self.plan):
+            if (dst is not None and tr.dst != dst) or not tr.secant_dst_refs or n not in end_values:
+                continue
+            rate = (end_values[n] - start_values[n])[tr.rate_index] / h
+            self.units[tr.dst].set(tr.secant_dst_refs, rate)
+
+    # stepping --------------------------------------------------------------------------------
+    def macro_step(self, h: float) -> str | None:
+        """Advance every unit from t to t + h, starting from the consistent point that the
+        last :meth:`exchange` made. Returns the name of a unit that discarded the step
+        (divergence), or None."""
+        t = self.t
+        start_values = self._last_exchange
+        states = {n: u.get_state() for n, u in self.units.items()} if self.iterations else {}
+        failed = self._pass(t, h, start_values, first=True)
+        for _ in range(self.iterations):
+            if failed:
+                break
+            end_values = self.exchange()  # consistent point at t + h of this pass
+            for name, unit in self.units.items():
+                unit.set_state(states[name])
+            self.exchange()  # back at t: the same values as start_values
+            self._set_secant_rates(start_values, end_values, h, None)
+            failed = self._pass(t, h, start_values, first=False)
+        self.t = t + h
+        return failed
+
+    def _pass(self, t: float, h: float, start_values: dict[int, np.ndarray], first: bool) -> str | None:
+        if self.scheme == "jacobi" or not first:
+            for name in self.system.step_order:
+                if not self.units[name].do_step(t, h):
+                    return name
+            return None
+        # Gauss-Seidel: after a unit has stepped, its outputs at t + h are made consistent
+        # with what the units stepped before it now output (its direct feedthrough), and the
+        # units still to step get the secant rates of those outputs over the step.
+        stepped: list[str] = []
+        for name in self.system.step_order:
+            if not self.units[name].do_step(t, h):
+                return name
+            stepped.append(name)
+            end = {}
+            for tr in self.plan:
+                if tr.dst == name and tr.src in stepped[:-1]:
+                    self.units[name].set(tr.dst_refs, self.units[tr.src].get(tr.src_refs))
+            for n, tr in enumerate(self.plan):
+                if tr.src == name and tr.dst not in stepped:
+                    end[n] = self.units[name].get(tr.src_refs)
+            self._set_secant_rates(start_values, end, h, None)
+        return None
+
+    # sampling --------------------------------------------------------------------------------
+    def sample(self) -> Sample:
+        v = self.units["vehicle"]
+        values = {k: v.get(refs) for k, refs in self._vehicle_refs.items()}
+        girder = self.units["guideway"].get(self._girder_refs)
+        return Sample(
+            airgap=values["airgap"],
+            force=values["force"],
+            sensor_gap=values["sensor_gap"],
+            sensor_acc=values["sensor_acc"],
+            carbody_acc=float(values["carbody_acc"][0]),
+            carbody_pitch_acc=float(values["carbody_pitch_acc"][0]),
+            bogie_acc=values["bogie_acc"],
+            current=values["current"],
+            voltage=self.units["controller"].get(self._voltage_refs),
+            deflection_mid=float(girder[0]),
+            moment_mid=float(girder[1]),
+        )
+
+
+def run_cosim(
+    scenario: Scenario,
+    progress: bool | None = None,
+    scheme: str | None = None,
+    macro_step_s: float | None = None,
+    iterations: int | None = None,
+    system: SystemDescription | None = None,
+) -> RunResult:
+    """Co-simulate ``scenario`` with the three FMUs; same outputs as the monolithic engine."""
+    from tqdm import tqdm
+
+    cfg = scenario.values["cosim"]
+    scheme = scheme or cfg["scheme"]
+    h = macro_step_s or cfg["macro_step_s"]
+    iterations = cfg["iterations"] if iterations is None else iterations
+    system = system or system_for_scenario(scenario)
+    n = max(1, int(round(scenario.duration_s / h)))
+    t_wall = _time.perf_counter()
+    cosim = CoSimulation(system, scheme=scheme, iterations=iterations)
+    recorder = Recorder(n + 1)
+    divergence: Divergence | None = None
+    try:
+        cosim.start(0.0)
+        with tqdm(
+            total=n,
+            desc=f"cosim {scenario.name}",
+            unit="step",
+            disable=(None if progress is None else not progress),
+            mininterval=0.5,
+            leave=False,
+        ) as bar:
+            for step in range(n + 1):
+                t = step * h
+                cosim.exchange()  # consistent point at t: outputs now match states and inputs
+                sample = cosim.sample()
+                recorder.add(t, sample)
+                x_car = scenario.start_x_m + scenario.speed_m_s * t
+                divergence = find_divergence(t, sample, np.zeros(1), scenario, x_car)
+                if divergence is not None or step == n:
+                    break
+                failed = cosim.macro_step(h)
+                if failed:  # record the state the failing step left, then stop
+                    t1 = t + h
+                    cosim.exchange()
+                    last = cosim.sample()
+                    recorder.add(t1, last)
+                    x_car = scenario.start_x_m + scenario.speed_m_s * t1
+                    divergence = find_divergence(t1, last, np.zeros(1), scenario, x_car) or Divergence(
+                        t1, x_car, t1 * scenario.speed_m_s, f"{failed} discarded the step"
+                    )
+                    break
+                if step % 100 == 99:
+                    bar.update(100)
+    finally:
+        cosim.free()
+    return RunResult(
+        scenario=scenario,
+        engine=f"cosim-{scheme}" + (f"-it{iterations}" if iterations else ""),
+        time=recorder.time[: recorder.n].copy(),
+        channels=recorder.channels(),
+        wall_time_s=_time.perf_counter() - t_wall,
+        divergence=divergence,
+        extra={"macro_step_s": h, "scheme": scheme, "iterations": iterations},
+    )
