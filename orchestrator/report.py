@@ -222,7 +222,7 @@ def plot_fig11(rows: list[Row], path: Path) -> None:
     plt.close(fig)
 
 
-def plot_stability(cases: list[Row], settings: dict[str, Any], path: Path) -> None:
+def plot_stability(cases: list[Row], settings: dict[str, Any], path: Path, title: str = "Stability map (nonlinear)") -> None:
     """First diverging speed vs z0 per ratio; the bar spans the bracket (last stable, first diverged)."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(8, 5))
@@ -249,7 +249,7 @@ def plot_stability(cases: list[Row], settings: dict[str, Any], path: Path) -> No
     ax.set_ylabel("first diverging speed [km/h]")
     ax.set_ylim(0, settings["high"] + 80)
     ax.set_title(
-        f"Stability map (nonlinear): ▲ stable up to {settings['high']:g} km/h, ● with bar = bisection bracket, "
+        f"{title}\n▲ stable up to {settings['high']:g} km/h, ● with bar = bisection bracket, "
         f"▼ diverges already at {settings['low']:g} km/h",
         fontsize=10,
     )
@@ -732,15 +732,21 @@ def _onset_text(case: Row) -> str:
 
 
 # --- the report -------------------------------------------------------------------------------
+def _cell(text: str) -> str:
+    """Text safe inside a Markdown table cell."""
+    return str(text).replace("|", "\\|")
+
+
 def _table(rows: list[Row], columns: list[tuple[str, str]]) -> str:
     head = "| " + " | ".join(label for _k, label in columns) + " |\n|" + "---|" * len(columns) + "\n"
-    return head + "".join("| " + " | ".join(fmt(r.get(k)) for k, _l in columns) + " |\n" for r in rows)
+    return head + "".join("| " + " | ".join(_cell(fmt(r.get(k))) for k, _l in columns) + " |\n" for r in rows)
 
 
 def _findings_table(findings: list[Finding]) -> str:
     lines = ["| study | paper's finding | ours | verdict |", "|---|---|---|---|"]
     for f in findings:
-        lines.append(f"| {f.study} | {f.paper} | {f.ours} | **{f.verdict}** |")
+        cells = (_cell(f.study), _cell(f.paper), _cell(f.ours), f"**{f.verdict}**")
+        lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -774,7 +780,7 @@ def _study_section(title: str, rows: list[Row] | None, manifest: Path, figure: s
 
 METRIC_COLUMNS = [
     ("status", "status"),
-    ("airgap_absmax_mm", "max |gap dev.| [mm]"),
+    ("airgap_absmax_mm", "max abs. gap dev. [mm]"),
     ("airgap_rms_mm", "RMS gap [mm]"),
     ("carbody_acc_max", "max car acc."),
     ("current_max_a", "max current [A]"),
@@ -853,9 +859,11 @@ def _stability_section(sweeps_dir: Path, name: str, out_dir: Path) -> tuple[list
     onsets = grid_onsets(load_rows(sweeps_dir, "fig9"), load_rows(sweeps_dir, "fig10_11"))
     for case in study["cases"]:  # the full-length grids are KIMM02
         case["grid_onset"] = onsets.get((case[RATIO], case[Z0]), "-") if base and base.profile_name == "kimm02" else "-"
-    plot_stability(study["cases"], study["bisect"], out_dir / f"{name}.png")
     b = study["bisect"]
     run_length = f"{base.run_length_m:g}" if base else "?"
+    profile = base.profile_name.upper() if base else "?"
+    title = f"{label}: first diverging speed, nonlinear, {profile}, runs of {run_length} m"
+    plot_stability(study["cases"], study["bisect"], out_dir / f"{name}.png", title)
     text = (
         f"## {label} map\n\n"
         f"{study['description'].rstrip('.')}. Engine `{study['engine']}`. Speeds scanned every {b['scan_step']:g} km/h from "
