@@ -127,6 +127,10 @@ def build_parser() -> argparse.ArgumentParser:
     from fmus.build import add_build_parser  # the FMUs (issue 3)
 
     add_build_parser(sub)
+
+    from orchestrator.ssp import add_export_ssp_parser  # interoperability (issue 6)
+
+    add_export_ssp_parser(sub, str(DEFAULT_SCENARIO))
     return parser
 
 

@@ -1,0 +1,435 @@
+"""The coupled system as an SSP 1.0 archive, and runs of it with other tools' masters.
+
+``maglev export-ssp [SCENARIO] --out maglev.ssp`` writes a System Structure and
+Parameterization archive: ``SystemStructure.ssd`` with the three FMUs as Components
+(``resources/maglev_vehicle.fmu`` etc.), a Connector (with causality and Real type) for
+every connected variable and every recorded response, the Connections of
+:func:`orchestrator.master.default_connections` (with the rate outputs ``wdot_*``,
+``force_rate`` and ``gap_rate`` as plain connections, as our Jacobi exchanges them), the
+scenario's parameter values inline as ``ParameterBindings`` (``ssv:ParameterSet``), unit
+definitions and a ``DefaultExperiment``. The FMUs go into ``resources/``.
+
+Other masters read the outputs right after ``doStep``, before the new inputs arrive (fmpy's
+``simulate_ssp`` and libcosim's fixed-step algorithm do). With direct feedthrough
+(vehicle ``w -> acc, gap``, controller ``acc -> voltage``) that is a different scheme from
+our Jacobi, which exchanges at the consistent point; :func:`run_outputs_after_step` runs
+that scheme on our own FMU layer, to check the other tools against (docs/own_controller.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+from xml.etree import ElementTree as ET
+
+import numpy as np
+
+from orchestrator.master import CosimError, SystemDescription, system_for_scenario
+from orchestrator.scenario import Scenario
+
+NS = {
+    "ssd": "http://ssp-standard.org/SSP1/SystemStructureDescription",
+    "ssc": "http://ssp-standard.org/SSP1/SystemStructureCommon",
+    "ssv": "http://ssp-standard.org/SSP1/SystemStructureParameterValues",
+    "osp": "http://opensimulationplatform.com/SSP/OSPAnnotations",
+}
+FMU_TYPE = "application/x-fmu-sharedlibrary"
+SSV_TYPES = {"Real": "Real", "Integer": "Integer", "Boolean": "Boolean", "String": "String", "Enumeration": "Integer"}
+
+
+def _n(name: str, n: int) -> list[str]:
+    return [f"{name}[{i + 1}]" for i in range(n)]
+
+
+# Responses recorded besides the coupling signals (unconnected output Connectors).
+MONITORED: dict[str, list[str]] = {
+    "vehicle": [*_n("airgap", 16), "carbody_acc", "carbody_pitch_acc", *_n("bogie_acc", 4), *_n("current", 8)],
+    "guideway": ["deflection_mid", "moment_mid"],
+    "controller": [],
+}
+
+for _prefix, _uri in NS.items():
+    ET.register_namespace(_prefix, _uri)
+
+
+def _q(prefix: str, tag: str) -> str:
+    return f"{{{NS[prefix]}}}{tag}"
+
+
+@dataclass(frozen=True)
+class Link:
+    """One SSP Connection: ``src.src_var`` (output) -> ``dst.dst_var`` (input)."""
+
+    src: str
+    src_var: str
+    dst: str
+    dst_var: str
+
+
+class _Described:
+    """An FMU's variables from its model description (no instance), for interface checks."""
+
+    def __init__(self, name: str, path: Path) -> None:
+        from fmpy import read_model_description
+
+        if not Path(path).is_file():
+            raise CosimError(f"{name}: FMU file {str(path)!r} does not exist")
+        self.name, self.path = name, Path(path)
+        self.md = read_model_description(str(path))
+        self.variables = {v.name: v for v in self.md.modelVariables}
+
+    def has(self, var: str, causality: str) -> bool:
+        v = self.variables.get(var)
+        return v is not None and v.causality == causality and v.type == "Real"
+
+    def require(self, var: str, causality: str, what: str) -> Any:
+        v = self.variables.get(var)
+        if v is None or v.causality != causality or v.type != "Real":
+            got = "no such variable" if v is None else f"a {v.causality} {v.type}"
+            raise CosimError(f"{self.name} ({self.path.name}): {var!r} must be a Real {causality} for {what}, found {got}")
+        return v
+
+
+def links(system: SystemDescription, fmus: dict[str, _Described]) -> list[Link]:
+    """The SSP connections of ``system``: every connection, plus its rate output -> rate
+    input where both sides offer them (a Connection's ``rate_src``/``rate``); a rate input
+    without a rate output stays unconnected (0, i.e. held), as in our Jacobi."""
+    out = []
+    for c in system.connections:
+        what = f"connection {c.src_unit}.{c.src_var} -> {c.dst_unit}.{c.dst_var}"
+        fmus[c.src_unit].require(c.src_var, "output", what)
+        fmus[c.dst_unit].require(c.dst_var, "input", what)
+        out.append(Link(c.src_unit, c.src_var, c.dst_unit, c.dst_var))
+        if c.rate and c.rate_src and fmus[c.dst_unit].has(c.rate, "input") and fmus[c.src_unit].has(c.rate_src, "output"):
+            out.append(Link(c.src_unit, c.rate_src, c.dst_unit, c.rate))
+    return out
+
+
+def _ssv_value(variable: Any, value: Any) -> tuple[str, str]:
+    """(ssv element name, value text) of a parameter value for an FMU variable."""
+    kind = SSV_TYPES.get(variable.type, "String")
+    if kind == "Real":
+        return kind, repr(float(value))
+    if kind == "Integer":
+        return kind, str(int(value))
+    if kind == "Boolean":
+        return kind, "true" if bool(value) else "false"
+    return kind, str(value)
+
+
+def system_structure(
+    system: SystemDescription, fmus: dict[str, _Described], sources: dict[str, str], stop_time_s: float, step_s: float, name: str
+) -> bytes:
+    """The ``SystemStructure.ssd`` document (bytes, UTF-8)."""
+    wires = links(system, fmus)
+    root = ET.Element(_q("ssd", "SystemStructureDescription"), version="1.0", name=name)
+    sys_el = ET.SubElement(root, _q("ssd", "System"), name="maglev", description="EMS maglev vehicle on elastic guideway")
+    elements = ET.SubElement(sys_el, _q("ssd", "Elements"))
+    units_used: set[str] = set()
+    for unit, fmu in fmus.items():
+        comp = ET.SubElement(elements, _q("ssd", "Component"), name=unit, type=FMU_TYPE, source=sources[unit])
+        names: dict[str, str] = {}
+        for w in wires:
+            if w.src == unit:
+                names.setdefault(w.src_var, "output")
+            if w.dst == unit:
+                names.setdefault(w.dst_var, "input")
+        for var in MONITORED.get(unit, []):
+            if fmu.has(var, "output"):
+                names.setdefault(var, "output")
+        connectors = ET.SubElement(comp, _q("ssd", "Connectors"))
+        for var, kind in sorted(names.items(), key=lambda kv: fmu.variables[kv[0]].valueReference):
+            con = ET.SubElement(connectors, _q("ssd", "Connector"), name=var, kind=kind)
+            unit_name = getattr(fmu.variables[var], "unit", None)
+            real = ET.SubElement(con, _q("ssc", "Real"))
+            if unit_name:
+                real.set("unit", unit_name)
+                units_used.add(unit_name)
+        params = system.units[unit].parameters
+        if params:
+            bindings = ET.SubElement(comp, _q("ssd", "ParameterBindings"))
+            values = ET.SubElement(ET.SubElement(bindings, _q("ssd", "ParameterBinding")), _q("ssd", "ParameterValues"))
+            pset = ET.SubElement(values, _q("ssv", "ParameterSet"), version="1.0", name=f"{unit}_parameters")
+            plist = ET.SubElement(pset, _q("ssv", "Parameters"))
+            for key, value in params.items():
+                variable = fmu.variables.get(key)
+                if variable is None or variable.causality != "parameter":
+                    raise CosimError(f"{unit} ({fmu.path.name}): has no parameter {key!r} (value {value!r})")
+                kind, text = _ssv_value(variable, value)
+                entry = ET.SubElement(ET.SubElement(plist, _q("ssv", "Parameter"), name=key), _q("ssv", kind), value=text)
+                if kind == "Real" and getattr(variable, "unit", None):
+                    entry.set("unit", variable.unit)
+                    units_used.add(variable.unit)
+    conns = ET.SubElement(sys_el, _q("ssd", "Connections"))
+    for w in wires:
+        ET.SubElement(
+            conns, _q("ssd", "Connection"), startElement=w.src, startConnector=w.src_var, endElement=w.dst, endConnector=w.dst_var
+        )
+    _add_units(root, units_used)
+    experiment = ET.SubElement(root, _q("ssd", "DefaultExperiment"), startTime="0.0", stopTime=repr(float(stop_time_s)))
+    annotation = ET.SubElement(
+        ET.SubElement(experiment, _q("ssd", "Annotations")), _q("ssc", "Annotation"), type="com.opensimulationplatform"
+    )
+    algorithm = ET.SubElement(annotation, _q("osp", "Algorithm"))
+    ET.SubElement(algorithm, _q("osp", "FixedStepAlgorithm"), baseStepSize=repr(float(step_s)))
+    ET.indent(root, space="  ")
+    return ET.tostring(root, encoding="UTF-8", xml_declaration=True)
+
+
+def _add_units(root: ET.Element, names: set[str]) -> None:
+    """``ssd:Units`` with the SI base-unit exponents of every unit used (fmus/build.py UNITS)."""
+    from fmus.build import UNITS
+
+    known = sorted(n for n in names if n in UNITS)
+    if not known:
+        return
+    units = ET.SubElement(root, _q("ssd", "Units"))
+    for name in known:
+        unit = ET.SubElement(units, _q("ssc", "Unit"), name=name)
+        ET.SubElement(unit, _q("ssc", "BaseUnit"), {k: str(v) for k, v in UNITS[name].items()})
+
+
+def export_ssp(
+    scenario: Scenario,
+    out: Path | str,
+    system: SystemDescription | None = None,
+    stop_time_s: float | None = None,
+    step_s: float | None = None,
+) -> Path:
+    """Write the SSP archive of ``scenario`` (default system: :func:`system_for_scenario`).
+
+    ``stop_time_s`` defaults to the scenario's duration [s], ``step_s`` to its
+    ``[cosim] macro_step_s`` [s]. Returns the archive's path.
+    """
+    system = system or system_for_scenario(scenario)
+    stop = scenario.duration_s if stop_time_s is None else stop_time_s
+    step = scenario.values["cosim"]["macro_step_s"] if step_s is None else step_s
+    fmus = {unit: _Described(unit, spec.path) for unit, spec in system.units.items()}
+    sources = {unit: f"resources/{Path(spec.path).name}" for unit, spec in system.units.items()}
+    if len(set(sources.values())) != len(sources):
+        sources = {unit: f"resources/{unit}_{Path(spec.path).name}" for unit, spec in system.units.items()}
+    ssd = system_structure(system, fmus, sources, stop, step, scenario.name)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    partial = out.with_name(f".{out.name}.part")
+    with zipfile.ZipFile(partial, "w", zipfile.ZIP_DEFLATED) as zf:
+        zf.writestr("SystemStructure.ssd", ssd)
+        for unit, spec in system.units.items():
+            zf.write(spec.path, sources[unit])
+    partial.replace(out)
+    return out
+
+
+# --- running the archive with fmpy --------------------------------------------------------------
+def fmpy_parameter_set(ssp: Path | str) -> Any:
+    """The archive's inline parameter bindings as one fmpy ``ParameterSet``.
+
+    fmpy 0.3.32's ``simulate_ssp`` ignores the ``ParameterBindings`` of the SSD and applies
+    only a ``parameter_set`` argument (names ``component.variable``); its ``set_value``
+    turns the ssv text ``"false"`` into ``True`` and cannot set String variables. So the
+    values are typed here, and String parameters are left out when they equal the FMU's
+    start value (a CosimError otherwise: fmpy could not run that archive faithfully).
+    """
+    from fmpy import read_model_description
+    from fmpy.ssp.ssd import Parameter, ParameterSet, find_components, read_ssd
+
+    ssd = read_ssd(str(ssp))
+    out = ParameterSet(name="maglev")
+    with zipfile.ZipFile(ssp) as zf:
+        for comp in find_components(ssd.system):
+            with zf.open(comp.source) as fmu:
+                md = read_model_description(fmu, validate=False)
+            starts = {v.name: v.start for v in md.modelVariables}
+            for binding in comp.parameterBindings:
+                for pset in binding.parameterValues:
+                    for p in pset.parameters:
+                        value: Any = p.value
+                        if p.type == "Real":
+                            value = float(value)
+                        elif p.type == "Integer":
+                            value = int(value)
+                        elif p.type == "Boolean":
+                            value = value.strip().lower() in ("true", "1")
+                        elif str(starts.get(p.name)) == value:
+                            continue
+                        else:
+                            raise CosimError(
+                                f"{comp.name}.{p.name} = {value!r}: fmpy's SSP simulator cannot set String parameters "
+                                f"(FMU default {starts.get(p.name)!r})"
+                            )
+                        out.parameters.append(Parameter(name=f"{comp.name}.{p.name}", type=p.type, value=value))
+    return out
+
+
+def simulate_with_fmpy(ssp: Path | str, stop_time_s: float, step_s: float) -> dict[str, np.ndarray]:
+    """Run the archive with fmpy's SSP master; ``{"time": t, "unit.var": values}``.
+
+    fmpy's simulate_ssp labels each row with the time at the *start* of the step but
+    records the outputs read after it; the times returned here are shifted to the end of
+    the step, so row k holds the outputs at ``(k + 1) * step_s``.
+
+    Its ``free_fmu`` unloads each FMU's shared library, which for pythonfmu FMUs may crash
+    the interpreter later (docs/interface.md): call this in a process of its own.
+    """
+    from fmpy.ssp.simulation import simulate_ssp
+
+    rows = simulate_ssp(str(ssp), stop_time=stop_time_s - 0.5 * step_s, step_size=step_s, parameter_set=fmpy_parameter_set(ssp))
+    data = {name: np.asarray(rows[name], dtype=float) for name in rows.dtype.names}
+    data["time"] = data["time"] + step_s
+    return data
+
+
+# --- the other tools' fixed-step master on our FMU layer -----------------------------------------
+def run_outputs_after_step(
+    system: SystemDescription, n_steps: int, step_s: float, record: dict[str, list[str]], integer_ns_clock: bool = False
+) -> dict:
+    """Jacobi as fmpy's ``simulate_ssp`` and libcosim do it, over our :class:`FmuUnit`.
+
+    Per step: every unit steps with the inputs it has; then every connected output is read
+    (outputs with direct feedthrough still see the *old* inputs) and only then written to
+    the inputs. Rate outputs are plain connections. ``record`` maps a unit to output names
+    read after each step. Returns ``{"time": (n,), "unit.var": (n,)}`` for t = h .. n h.
+    ``integer_ns_clock``: communication times as libcosim makes them (``k * h_ns / 1e9``
+    from integer nanoseconds) instead of ``k * h``; they differ in the last bit, which
+    decides on which side of a support a magnet exactly at one is (docs/own_controller.md).
+    """
+    from orchestrator.master import CoSimulation
+
+    step_ns = int(round(step_s * 1e9))
+
+    def time_at(k: int) -> float:
+        return (k * step_ns) / 1e9 if integer_ns_clock else k * step_s
+
+    cosim = CoSimulation(system, scheme="jacobi")
+    try:
+        cosim.start(0.0)
+        cosim.exchange()  # t = 0: everything at equilibrium, a consistent start like theirs
+        refs = {u: cosim.units[u].refs(names) for u, names in record.items()}
+        out = {f"{u}.{n}": np.empty(n_steps) for u, names in record.items() for n in names}
+        for k in range(n_steps):
+            for name in system.step_order:
+                if not cosim.units[name].do_step(time_at(k), step_ns / 1e9 if integer_ns_clock else step_s):
+                    raise CosimError(f"{name} discarded the step at t = {time_at(k):.6f} s")
+            for u, r in refs.items():
+                for name, value in zip(record[u], cosim.units[u].get(r)):
+                    out[f"{u}.{name}"][k] = value
+            moved = []
+            for tr in cosim.plan:
+                src = cosim.units[tr.src]
+                rates = src.get(tr.rate_src_refs) if tr.rate_src_refs else None
+                moved.append((tr, src.get(tr.src_refs), rates))
+            for tr, values, rates in moved:
+                cosim.units[tr.dst].set(tr.dst_refs, values)
+                if rates is not None:
+                    cosim.units[tr.dst].set(tr.rate_dst_refs, rates)
+    finally:
+        cosim.free()
+    out["time"] = step_s * np.arange(1, n_steps + 1)
+    return out
+
+
+# --- command line ----------------------------------------------------------------------------------
+def cmd_export_ssp(args: argparse.Namespace) -> int:
+    """``maglev export-ssp``: write the archive and say what is in it."""
+    from orchestrator.cli import _load
+
+    scenario = _load(args.scenario, None)
+    path = export_ssp(scenario, args.out, stop_time_s=args.stop_time)
+    with zipfile.ZipFile(path) as zf:
+        root = ET.fromstring(zf.read("SystemStructure.ssd"))
+        names = zf.namelist()
+    n_conn = len(root.findall(".//ssd:Connection", NS))
+    n_par = len(root.findall(".//ssv:Parameter", NS))
+    print(f"{path}: {len(names) - 1} FMUs, {n_conn} connections, {n_par} parameter values", file=sys.stderr)
+    return 0
+
+
+def add_export_ssp_parser(sub: Any, default_scenario: str) -> None:
+    """Register ``maglev export-ssp`` on the command line's subparsers."""
+    parser = sub.add_parser("export-ssp", help="write the coupled system as an SSP 1.0 archive (SystemStructure.ssd + FMUs)")
+    parser.add_argument("scenario", nargs="?", default=default_scenario, help="scenario TOML file")
+    parser.add_argument("--out", default="maglev.ssp", help="archive to write (default maglev.ssp)")
+    parser.add_argument("--stop-time", type=float, help="DefaultExperiment stop time [s] (default: the scenario's duration)")
+    parser.set_defaults(func=cmd_export_ssp)
+
+
+# --- the OSP engine (libcosim) -------------------------------------------------------------------
+def simulate_with_libcosim(
+    n_steps: int,
+    step_s: float,
+    record: dict[str, list[str]],
+    system: SystemDescription | None = None,
+    ssp: Path | str | None = None,
+) -> dict[str, np.ndarray]:
+    """Run the system in libcosim (libcosimpy) with its fixed-step algorithm.
+
+    Either from ``system``: each FMU added as a local slave, its parameters set with
+    libcosim's initial-value API and every :func:`links` connection made with
+    ``connect_real_variables``; or from an SSP archive ``ssp`` (libcosim's own SSP loader,
+    which applies the archive's parameter bindings). ``record`` maps a unit to outputs
+    read after each step (last-value observer). Returns ``{"time", "unit.var"}`` for
+    t = h .. n h. libcosim frees the FMUs (and unloads their libraries) when the execution
+    is destroyed: run it in a process of its own (docs/interface.md, pythonfmu quirks).
+    """
+    from libcosimpy.CosimEnums import CosimVariableType
+    from libcosimpy.CosimExecution import CosimExecution
+    from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
+    from libcosimpy.CosimObserver import CosimObserver
+    from libcosimpy.CosimSlave import CosimLocalSlave
+
+    log_output_level(CosimLogLevel.WARNING)
+    step_ns = int(round(step_s * 1e9))
+    keep: list[Any] = []  # local slaves must outlive the execution's use of them
+    if ssp is not None:
+        execution = CosimExecution.from_ssp_file(str(ssp), step_ns)
+        index = {s.name.decode(): s.index for s in execution.slave_infos()}
+    else:
+        if system is None:
+            raise ValueError("give a system or an SSP archive")
+        execution = CosimExecution.from_step_size(step_ns)
+        index = {}
+        for unit, spec in system.units.items():
+            slave = CosimLocalSlave(fmu_path=str(Path(spec.path).resolve()), instance_name=unit)
+            keep.append(slave)
+            index[unit] = execution.add_local_slave(slave)
+            if index[unit] < 0:
+                raise CosimError(f"libcosim could not load {unit} ({spec.path})")
+    variables = {u: {v.name.decode(): v for v in execution.slave_variables(i)} for u, i in index.items()}
+    if ssp is None:
+        assert system is not None
+        setters = {
+            CosimVariableType.REAL: (execution.real_initial_value, float),
+            CosimVariableType.INTEGER: (execution.integer_initial_value, int),
+            CosimVariableType.BOOLEAN: (execution.boolean_initial_value, bool),
+            CosimVariableType.STRING: (execution.string_initial_value, str),
+        }
+        for unit, spec in system.units.items():
+            for key, value in spec.parameters.items():
+                if key not in variables[unit]:
+                    raise CosimError(f"{unit}: has no parameter {key!r} (value {value!r})")
+                v = variables[unit][key]
+                setter, convert = setters[CosimVariableType(v.type)]
+                if not setter(index[unit], v.reference, convert(value)):
+                    raise CosimError(f"libcosim refused {unit}.{key} = {value!r}")
+        fmus = {unit: _Described(unit, spec.path) for unit, spec in system.units.items()}
+        for w in links(system, fmus):
+            src, dst = variables[w.src][w.src_var], variables[w.dst][w.dst_var]
+            if execution.connect_real_variables(index[w.src], src.reference, index[w.dst], dst.reference) != 0:
+                raise CosimError(f"libcosim refused the connection {w.src}.{w.src_var} -> {w.dst}.{w.dst_var}")
+    observer = CosimObserver.create_last_value()
+    execution.add_observer(observer)
+    refs = {u: [variables[u][n].reference for n in names] for u, names in record.items()}
+    out = {f"{u}.{n}": np.empty(n_steps) for u, names in record.items() for n in names}
+    for k in range(n_steps):
+        if not execution.step(1):
+            raise CosimError(f"libcosim: step {k + 1} (t = {(k + 1) * step_s:.6f} s) failed: {execution.status()}")
+        for u, r in refs.items():
+            for name, value in zip(record[u], observer.last_real_values(index[u], r)):
+                out[f"{u}.{name}"][k] = value
+    out["time"] = step_s * np.arange(1, n_steps + 1)
+    del keep
+    return out

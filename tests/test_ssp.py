@@ -1,0 +1,121 @@
+"""SSP export: the archive's structure, and a run of it with fmpy's SSP master.
+
+fmpy 0.3.32's ``simulate_ssp`` is a plain fixed-step Jacobi master: every FMU steps with
+the inputs it has, then all outputs are read and passed on. It is compared, to rounding,
+with our FMU layer running that same exchange rule (:func:`run_outputs_after_step`); our
+own Jacobi exchanges at the consistent point and is a different scheme (test_libcosim.py).
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+from xml.etree import ElementTree as ET
+
+import numpy as np
+import pytest
+
+from orchestrator.cli import main
+from orchestrator.master import default_connections, scenario_parameters, system_for_scenario
+from orchestrator.scenario import Scenario
+from orchestrator.ssp import NS, export_ssp, fmpy_parameter_set, run_outputs_after_step
+
+ROOT = Path(__file__).resolve().parents[1]
+SHORT = {"run": {"run_length_m": 60.0}, "guideway": {"n_spans": 3, "monitor_span": 1}}
+STOP_S, STEP_S = 0.3, 1e-3
+
+
+@pytest.fixture(scope="module")
+def archive(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return export_ssp(Scenario.from_dict(SHORT), tmp_path_factory.mktemp("ssp") / "maglev.ssp", stop_time_s=STOP_S)
+
+
+def test_archive_structure(archive: Path) -> None:
+    """Three FMU components in resources/, a Real connector for each connected variable,
+    every connection of the interface contract (with the rate outputs), inline parameters."""
+    from fmpy.ssp.ssd import read_ssd
+
+    ssd = read_ssd(str(archive))  # validates against the SSP 1.0 schema
+    with zipfile.ZipFile(archive) as zf:
+        names = set(zf.namelist())
+        root = ET.fromstring(zf.read("SystemStructure.ssd"))
+    comps = {c.get("name"): c for c in root.iterfind(".//ssd:Component", NS)}
+    assert {n: c.get("source") for n, c in comps.items()} == {
+        "guideway": "resources/maglev_guideway.fmu",
+        "vehicle": "resources/maglev_vehicle.fmu",
+        "controller": "resources/maglev_controller.fmu",
+    }
+    assert {c.get("source") for c in comps.values()} <= names
+    conns = {
+        (c.get("startElement"), c.get("startConnector"), c.get("endElement"), c.get("endConnector"))
+        for c in root.iterfind(".//ssd:Connection", NS)
+    }
+    expected = set()
+    for c in default_connections():
+        expected.add((c.src_unit, c.src_var, c.dst_unit, c.dst_var))
+        if c.rate_src:
+            expected.add((c.src_unit, c.rate_src, c.dst_unit, c.rate))
+    assert conns == expected and len(conns) == 112
+    for unit, comp in comps.items():
+        kinds = {c.get("name"): c.get("kind") for c in comp.iterfind("ssd:Connectors/ssd:Connector", NS)}
+        assert all(comp.find(f"ssd:Connectors/ssd:Connector[@name='{n}']/ssc:Real", NS) is not None for n in kinds)
+        for src, sv, dst, dv in conns:
+            if src == unit:
+                assert kinds[sv] == "output"
+            if dst == unit:
+                assert kinds[dv] == "input"
+    force = comps["vehicle"].find("ssd:Connectors/ssd:Connector[@name='force[1]']/ssc:Real", NS)
+    assert force.get("unit") == "N"
+    params = scenario_parameters(Scenario.from_dict(SHORT))
+    bound = {p.name: p for p in fmpy_parameter_set(archive).parameters}
+    assert bound["guideway.n_spans"].value == 3 and bound["guideway.rigid"].value is False
+    assert bound["vehicle.x_car0"].value == params["vehicle"]["x_car0"]
+    assert "vehicle.em_model" not in bound  # a String at its default: fmpy cannot set it, need not
+    n_values = len(root.findall(".//ssv:Parameter", NS))
+    assert n_values == sum(len(p) for p in params.values())
+    experiment = root.find("ssd:DefaultExperiment", NS)
+    assert float(experiment.get("stopTime")) == STOP_S
+    assert ssd.system.name == "maglev"
+
+
+def test_fmpy_runs_the_archive(archive: Path, tmp_path: Path) -> None:
+    """fmpy's simulate_ssp (in its own process: it unloads the FMU libraries) levitates the
+    vehicle and reproduces our FMU layer under the same exchange rule to rounding."""
+    out = tmp_path / "fmpy.npz"
+    code = (
+        "import sys, numpy as np\n"
+        "from orchestrator.ssp import simulate_with_fmpy\n"
+        "np.savez(sys.argv[2], **simulate_with_fmpy(sys.argv[1], float(sys.argv[3]), float(sys.argv[4])))\n"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", code, str(archive), str(out), str(STOP_S), str(STEP_S)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    data = dict(np.load(out))
+    n = int(round(STOP_S / STEP_S))
+    assert data["time"].shape == (n,) and abs(data["time"][-1] - STOP_S) < 1e-9
+    gaps = np.stack([data[f"vehicle.airgap[{k}]"] for k in range(1, 17)], axis=-1)
+    assert np.all(np.isfinite(gaps)) and np.abs(gaps).max() < 0.008  # total gap stays > 0
+    assert np.abs(gaps).max() > 1e-4  # and it did move: the roughness was applied
+    record = {"vehicle": [f"airgap[{k}]" for k in range(1, 17)] + ["carbody_acc"], "controller": ["voltage[1]"]}
+    ours = run_outputs_after_step(system_for_scenario(Scenario.from_dict(SHORT)), n, STEP_S, record)
+    for key in ("vehicle.airgap[16]", "vehicle.carbody_acc", "controller.voltage[1]"):
+        assert np.abs(data[key] - ours[key]).max() <= 1e-9 * np.abs(ours[key]).max(), key
+
+
+def test_export_ssp_command(tmp_path: Path, capsys) -> None:
+    scenario_file = tmp_path / "s.toml"
+    scenario_file.write_text("[run]\nrun_length_m = 30.0\n[guideway]\nn_spans = 2\nmonitor_span = 1\n")
+    out = tmp_path / "x.ssp"
+    assert main(["export-ssp", str(scenario_file), "--out", str(out)]) == 0
+    assert "112 connections" in capsys.readouterr().err
+    with zipfile.ZipFile(out) as zf:
+        root = ET.fromstring(zf.read("SystemStructure.ssd"))
+    stop = float(root.find("ssd:DefaultExperiment", NS).get("stopTime"))
+    assert abs(stop - 30.0 / (300 / 3.6)) < 1e-12
