@@ -61,7 +61,10 @@ def _record(
     _dy, resp, dv, q = evaluated
     sample = system.sample(y, resp, dv, q)
     recorder.add(t, sample)
-    return find_divergence(t, sample, y, scenario, system.car_position(t))
+    return find_divergence(t, sample, y, scenario, system.car_position(t), system.vehicle.nominal_gap_m)
+
+
+GEOMETRY_BLOCK = 500  # steps whose time-only geometry is computed at once (vectorised)
 
 
 def _rk4(system: CoupledSystem, scenario: Scenario, progress: bool | None) -> tuple[Recorder, Divergence | None]:
@@ -72,6 +75,9 @@ def _rk4(system: CoupledSystem, scenario: Scenario, progress: bool | None) -> tu
     with np.errstate(all="ignore"), _progress(n, f"monolithic {scenario.name}", progress) as bar:
         for step in range(n + 1):
             t = step * h
+            if step % GEOMETRY_BLOCK == 0:  # the stage times of the next block of steps
+                t_block = np.arange(step, min(step + GEOMETRY_BLOCK, n + 1)) * h
+                system.prepare_geometry(np.concatenate((t_block, t_block + 0.5 * h, t_block + h)))
             first = system.evaluate(t, y)  # k1 of this step doubles as the output sample at t
             divergence = _record(system, recorder, scenario, t, y, first)
             if divergence is not None or step == n:

@@ -90,9 +90,12 @@ class RunResult:
         return self.time * self.scenario.speed_m_s
 
 
-def find_divergence(t: float, sample: Sample, state: np.ndarray, scenario: Scenario, x_car: float) -> Divergence | None:
-    """Contact (a total gap <= 0) or a non-finite state or response."""
-    z0 = scenario.vehicle_params().nominal_gap_m
+def find_divergence(
+    t: float, sample: Sample, state: np.ndarray, scenario: Scenario, x_car: float, nominal_gap_m: float | None = None
+) -> Divergence | None:
+    """Contact (a total gap <= 0) or a non-finite state or response (``nominal_gap_m``:
+    the scenario's z0, if the caller has it at hand)."""
+    z0 = scenario.vehicle_params().nominal_gap_m if nominal_gap_m is None else nominal_gap_m
     distance = t * scenario.speed_m_s
     if not (np.all(np.isfinite(state)) and np.all(np.isfinite(sample.airgap)) and np.all(np.isfinite(sample.voltage))):
         return Divergence(t, x_car, distance, "non-finite")

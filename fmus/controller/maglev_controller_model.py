@@ -101,6 +101,23 @@ def derivatives(x: np.ndarray, y: np.ndarray, ss: StateSpace) -> np.ndarray:
     return x @ ss.A.T + y @ ss.B.T
 
 
+class Fused(NamedTuple):
+    """:func:`derivatives` and :func:`voltage` as one product: ``[x' | dv] = x @ XC + y @ YD``."""
+
+    XC: np.ndarray  # (5, 6) = [A^T | C]
+    YD: np.ndarray  # (2, 6) = [B^T | D]
+
+
+def fuse(ss: StateSpace) -> Fused:
+    return Fused(np.hstack((ss.A.T, ss.C[:, None])), np.hstack((ss.B.T, ss.D[:, None])))
+
+
+def rates_and_voltage(x: np.ndarray, acc: np.ndarray, gap: np.ndarray, fused: Fused) -> np.ndarray:
+    """``(8, 6)``: estimator rates in columns 0-4 (:func:`derivatives`), voltage in column 5
+    (:func:`voltage`), for states ``x`` (8, 5) and measured ``acc``, ``gap`` (8,)."""
+    return x @ fused.XC + (acc[:, None] * fused.YD[0] + gap[:, None] * fused.YD[1])
+
+
 class Discretised(NamedTuple):
     """Exact discretisation over a step h with inputs linear in time (first-order hold).
 

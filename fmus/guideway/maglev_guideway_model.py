@@ -14,6 +14,7 @@ Modal coordinates are kept as arrays of shape ``(n_spans, n_modes)``.
 from __future__ import annotations
 
 import csv
+import math
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -93,6 +94,26 @@ class GuidewayParams:
         """sqrt(2/(m L)) of the mass-normalised modes [1/sqrt(kg)]."""
         return float(np.sqrt(2.0 / (self.mass_per_length_kg_m * self.span_length_m)))
 
+    @cached_property
+    def modal_damping(self) -> np.ndarray:
+        """2 xi omega_n [1/s] of the modal equations."""
+        return 2.0 * self.damping_ratio * self.omega
+
+    @cached_property
+    def modal_stiffness(self) -> np.ndarray:
+        """omega_n^2 [1/s^2] of the modal equations."""
+        return self.omega * self.omega
+
+    @cached_property
+    def midspan_sine(self) -> np.ndarray:
+        """sin(n pi / 2) of the modes: phi_n(L/2) / sqrt(2/(m L))."""
+        return np.sin(self.wavenumbers * self.span_length_m / 2)
+
+    @cached_property
+    def midspan_curvature_shape(self) -> np.ndarray:
+        """(n pi/L)^2 phi_n(L/2): the moment at midspan is EI times its product with q."""
+        return self.wavenumbers**2 * (self.shape_amplitude * self.midspan_sine)
+
     @property
     def state_shape(self) -> tuple[int, int]:
         return (self.n_spans, self.modes_active)
@@ -162,14 +183,111 @@ def girder_rate(points: ModalPoints, q: np.ndarray, qd: np.ndarray, speed_m_s: f
 
 def modal_acceleration(q: np.ndarray, qd: np.ndarray, modal_load: np.ndarray, p: GuidewayParams) -> np.ndarray:
     """qdd = Q - 2 xi omega qd - omega^2 q for every span and mode."""
+    return modal_load - p.modal_damping * qd - p.modal_stiffness * q
+
+
+# --- fast path: only the spans under the vehicle ------------------------------------------
+# The vehicle covers ~10 m, so at most a few spans carry load at any time. Spans ahead of it
+# are at rest (exactly zero) until it reaches them, and a span it has left is a free damped
+# oscillator that never acts on the vehicle again. The functions below therefore work on an
+# "active" set of spans: a window of consecutive spans that covers every point during a step,
+# plus the monitored span (its free vibration after the vehicle has left is an output).
+# Every other span is left as it is (ahead: zero, which is exact; behind: held; use
+# free_vibration() for its exact state if it is ever needed). The mode shapes of the points
+# are packed into dense matrices over the active modes, so that deflections, rates and modal
+# loads are single matrix products (same sums as modal_points/girder_*/modal_force, in another
+# order: tests check them against those to ~1e-15).
+def window_width(extent_m: float, p: GuidewayParams) -> int:
+    """Spans a window needs to cover points spread over ``extent_m`` [m] (clipped to n_spans)."""
+    return int(min(p.n_spans, np.floor(extent_m / p.span_length_m) + 2))
+
+
+def window_start(x_min: float | np.ndarray, width: int, p: GuidewayParams) -> int | np.ndarray:
+    """First span of the window of ``width`` spans that contains every point in
+    ``[x_min, x_min + extent]`` (``width`` from :func:`window_width` for that extent)."""
+    if np.ndim(x_min) == 0:
+        return int(min(max(math.floor(x_min / p.span_length_m), 0), p.n_spans - width))
+    first = np.floor(np.asarray(x_min) / p.span_length_m)
+    return np.clip(first, 0, p.n_spans - width).astype(int)
+
+
+def active_spans(lo: int, width: int, p: GuidewayParams) -> np.ndarray:
+    """The window ``lo .. lo+width-1`` and, after it if it is not inside, the monitored span."""
+    spans = list(range(lo, lo + width))
+    if p.modes_active and p.monitor_span not in spans:
+        spans.append(p.monitor_span)
+    return np.array(spans, dtype=int)
+
+
+class ActiveShapes(NamedTuple):
+    """Mode shapes of points over the active modes of a window (zero off the window)."""
+
+    phi: np.ndarray  # (..., P, A*N) phi_n(x_p) in the column of mode n of the point's span
+    dphi: np.ndarray  # (..., P, A*N) slopes d phi_n / dx
+
+
+def active_shapes(x: np.ndarray, lo: int | np.ndarray, n_active: int, width: int, p: GuidewayParams) -> ActiveShapes:
+    """Dense mode-shape matrices of points ``x`` (..., P) over ``n_active`` spans whose first
+    ``width`` are the window starting at ``lo`` (scalar, or one per leading index of x).
+
+    Same values as :func:`modal_points` (a point's shapes sit in the columns of its span's
+    modes, zeros elsewhere), so ``phi @ q_active`` is :func:`girder_deflection`.
+    """
+    x = np.asarray(x, dtype=float)
+    N = p.modes_active
+    span_f = np.floor(x / p.span_length_m)
+    on = (span_f >= 0) & (span_f < p.n_spans)
+    local = x - span_f * p.span_length_m
+    arg = local[..., None] * p.wavenumbers
+    amp = p.shape_amplitude * on[..., None]
+    phi = amp * np.sin(arg)
+    dphi = amp * p.wavenumbers * np.cos(arg)
+    # window column of each point's span; a point off the girders has zero shapes, so any
+    # column in the window will do for it
+    col = (span_f - np.asarray(lo)[..., None]).astype(np.intp)
+    np.maximum(col, 0, out=col)
+    np.minimum(col, width - 1, out=col)
+    rows, col = np.arange(col.size), col.ravel()
+    out = []
+    for values in (phi, dphi):
+        dense = np.zeros((col.size, n_active, N))
+        dense[rows, col] = values.reshape(-1, N)
+        out.append(dense.reshape(*x.shape, n_active * N))
+    return ActiveShapes(*out)
+
+
+def active_surface(
+    shapes: ActiveShapes, q: np.ndarray, qd: np.ndarray, speed_m_s: float, zr: np.ndarray, dzr: np.ndarray
+) -> Surface:
+    """:func:`surface` from the active modal coordinates ``q``, ``qd`` (A*N,) and the
+    irregularity ``(zr, dzr)`` at the points."""
+    vg = shapes.phi @ q
+    vgd = shapes.phi @ qd + speed_m_s * (shapes.dphi @ q)
+    return Surface(vg + zr, vgd + speed_m_s * dzr, vg)
+
+
+def active_modal_force(phi: np.ndarray, force: np.ndarray) -> np.ndarray:
+    """:func:`modal_force` on the active modes (A*N,) of point loads with shapes ``phi`` (P, A*N)."""
+    return force @ phi
+
+
+def free_vibration(q: np.ndarray, qd: np.ndarray, dt: float, p: GuidewayParams) -> tuple[np.ndarray, np.ndarray]:
+    """Exact state of unloaded spans after ``dt`` [s]: each mode is a free damped oscillator
+    (underdamped, xi < 1). ``q``, ``qd`` of shape (..., n_modes)."""
     w = p.omega
-    return modal_load - 2.0 * p.damping_ratio * w * qd - w * w * q
+    xi = p.damping_ratio
+    wd = w * np.sqrt(1.0 - xi * xi)
+    e = np.exp(-xi * w * dt)
+    c, s = np.cos(wd * dt), np.sin(wd * dt)
+    q1 = e * (q * (c + xi * w / wd * s) + qd * s / wd)
+    qd1 = e * (qd * (c - xi * w / wd * s) - q * w * w / wd * s)
+    return q1, qd1
 
 
 def midspan_deflection(q: np.ndarray, p: GuidewayParams, span: int | None = None) -> float:
     """Deflection at the centre of a span [m, down +] (default: the monitored span)."""
     s = p.monitor_span if span is None else span
-    return float(np.sin(p.wavenumbers * p.span_length_m / 2) @ q[s] * p.shape_amplitude) if p.modes_active else 0.0
+    return float(p.midspan_sine @ q[s] * p.shape_amplitude) if p.modes_active else 0.0
 
 
 def midspan_moment(q: np.ndarray, p: GuidewayParams, span: int | None = None) -> float:
@@ -177,8 +295,7 @@ def midspan_moment(q: np.ndarray, p: GuidewayParams, span: int | None = None) ->
     s = p.monitor_span if span is None else span
     if not p.modes_active:
         return 0.0
-    phi_mid = p.shape_amplitude * np.sin(p.wavenumbers * p.span_length_m / 2)
-    return float(p.bending_stiffness_nm2 * (p.wavenumbers**2 * phi_mid) @ q[s])
+    return float(p.bending_stiffness_nm2 * p.midspan_curvature_shape @ q[s])
 
 
 def static_midspan_response(
@@ -263,6 +380,11 @@ class Irregularity:
         self.start_m = start_m
         self._spline = CubicSpline(self.x_m, self.z_m, bc_type="natural")
         self._slope = self._spline.derivative()
+        # pieces of both splines for the direct evaluation in __call__ (same breakpoints)
+        self._breaks = np.ascontiguousarray(self._spline.x)
+        self._n_pieces = len(self._breaks) - 1
+        self._coef = np.ascontiguousarray(self._spline.c)  # (4, pieces), highest power first
+        self._dcoef = np.ascontiguousarray(self._slope.c)  # (3, pieces)
 
     @classmethod
     def none(cls) -> Irregularity:
@@ -273,7 +395,32 @@ class Irregularity:
         return float(self.x_m[-1])
 
     def __call__(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(z_r [m], dz_r/dx [-])`` at positions ``x`` [m]."""
+        """``(z_r [m], dz_r/dx [-])`` at positions ``x`` [m].
+
+        Evaluates the spline pieces directly with the same operations as scipy's PPoly
+        (``c3 + c2 s + c1 s^2 + c0 s^3``), bit for bit, at a fraction of its call cost;
+        the fade-in and the range mask are skipped where they change nothing.
+        :meth:`reference` is the straightforward evaluation (tests compare both).
+        """
+        x = np.asarray(x, dtype=float)
+        lo, hi = self.x_m[0], self.x_m[-1]
+        x_min, x_max = x.min(initial=np.inf), x.max(initial=-np.inf)
+        if not (x_min >= max(self.start_m, lo) and x_max <= hi):
+            return self.reference(x)  # some points outside the profile: the general path
+        if self.fade_in_m > 0 and not (x_min - self.start_m >= self.fade_in_m * (1.0 + 1e-12)):
+            return self.reference(x)  # inside the fade-in
+        k = np.searchsorted(self._breaks, x, side="right")
+        k -= 1  # piece k holds breaks[k] <= x < breaks[k+1]; x >= lo, so k >= 0 ...
+        np.minimum(k, self._n_pieces - 1, out=k)  # ... and x = hi belongs to the last piece
+        s = x - self._breaks.take(k)
+        s2 = s * s
+        c, d = self._coef.take(k, axis=1), self._dcoef.take(k, axis=1)
+        z = c[3] + c[2] * s + c[1] * s2 + c[0] * (s2 * s)
+        dz = d[2] + d[1] * s + d[0] * s2
+        return z, dz
+
+    def reference(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(z_r, dz_r/dx)`` the straightforward way (scipy spline, fade, range mask)."""
         x = np.asarray(x, dtype=float)
         inside = (x >= max(self.start_m, self.x_m[0])) & (x <= self.x_m[-1])
         xc = np.clip(x, self.x_m[0], self.x_m[-1])
@@ -332,7 +479,54 @@ def advance(
 
     Loads ``force + force_rate*tau`` [N] move with the points, which start at ``x0`` [m]
     and travel at ``speed_m_s``. Returns new ``(q, qd)``.
+
+    Only the active spans are integrated (the window that holds the points during the step,
+    and the monitored span): the others are returned unchanged, which is exact for spans
+    ahead of the points (at rest) and holds the free vibration of spans the points have
+    left (it never loads them again; :func:`free_vibration` gives its exact state).
+    :func:`advance_reference` integrates every span.
     """
+    if not p.modes_active:
+        return q.copy(), qd.copy()
+    h = dt / n_substeps
+    x0 = np.asarray(x0, dtype=float)
+    x_min = float(x0.min())
+    width = window_width(float(x0.max()) - x_min + abs(speed_m_s) * dt, p)
+    lo = window_start(min(x_min, x_min + speed_m_s * dt), width, p)
+    spans = active_spans(lo, width, p)
+    shape = (len(spans), p.modes_active)
+    tau = np.arange(n_substeps)[:, None] * h + np.array([0.0, 0.5 * h, h])  # stage times of every sub-step
+    phi = active_shapes(x0 + speed_m_s * tau[..., None], lo, len(spans), width, p).phi  # (n, 3, P, A*N)
+
+    def rhs(qq: np.ndarray, vv: np.ndarray, n: int, stage: int) -> tuple[np.ndarray, np.ndarray]:
+        load = active_modal_force(phi[n, stage], force + force_rate * tau[n, stage]).reshape(shape)
+        return vv, modal_acceleration(qq, vv, load, p)
+
+    qa, qda = q[spans], qd[spans]
+    for n in range(n_substeps):
+        a1, b1 = rhs(qa, qda, n, 0)
+        a2, b2 = rhs(qa + 0.5 * h * a1, qda + 0.5 * h * b1, n, 1)
+        a3, b3 = rhs(qa + 0.5 * h * a2, qda + 0.5 * h * b2, n, 1)
+        a4, b4 = rhs(qa + h * a3, qda + h * b3, n, 2)
+        qa = qa + (h / 6.0) * (a1 + 2 * a2 + 2 * a3 + a4)
+        qda = qda + (h / 6.0) * (b1 + 2 * b2 + 2 * b3 + b4)
+    q, qd = q.copy(), qd.copy()
+    q[spans], qd[spans] = qa, qda
+    return q, qd
+
+
+def advance_reference(
+    q: np.ndarray,
+    qd: np.ndarray,
+    x0: np.ndarray,
+    speed_m_s: float,
+    force: np.ndarray,
+    force_rate: np.ndarray,
+    dt: float,
+    p: GuidewayParams,
+    n_substeps: int = 1,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`advance` the straightforward way: every span integrated."""
     if not p.modes_active:
         return q.copy(), qd.copy()
     h = dt / n_substeps

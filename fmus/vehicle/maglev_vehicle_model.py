@@ -94,6 +94,11 @@ class VehicleParams:
     def matrices(self) -> VehicleMatrices:
         return build_matrices(self)
 
+    @cached_property
+    def fast(self) -> FastVehicle:
+        """Precomputed form of :func:`respond` and :func:`current_rate` (same equations)."""
+        return FastVehicle(self)
+
 
 def check_params(p: VehicleParams) -> list[str]:
     """Return a readable message for every impossible parameter (empty when all fine)."""
@@ -286,6 +291,75 @@ def derivatives(y: np.ndarray, response: VehicleResponse, dv: np.ndarray, p: Veh
     return np.concatenate((qd, response.qdd, didt))
 
 
+class FastVehicle:
+    """:func:`respond`, :func:`current_rate` and :func:`derivatives` with the constant
+    matrices combined once, for the engines' inner loops.
+
+    The same equations as the functions above (tests compare them to ~1e-15): the gaps at
+    magnets and sensors and the sensor gap rate are one product with ``[q, qdot]``; the
+    accelerations ``qdd`` and the sensor accelerations ``H qdd`` are one affine map of
+    ``[q, qdot]`` and the magnet forces (``M^-1`` folded in). Only the summation order of
+    the matrix products differs; the magnet force and the current rate are the same
+    operations as :func:`magnet_force` and :func:`current_rate`.
+    """
+
+    def __init__(self, p: VehicleParams) -> None:
+        m = p.matrices
+        self.p = p
+        zero = np.zeros_like(m.sensor)
+        # [G q; H q; H qdot] = gap_map @ [q, qdot]
+        top = np.hstack((m.magnet, np.zeros_like(m.magnet)))
+        self.gap_map = np.vstack((top, np.hstack((m.sensor, zero)), np.hstack((zero, m.sensor))))
+        # [qdd; H qdd] = acc_state @ [q, qdot] - acc_force @ (F - F_m0)
+        inv_m = 1.0 / m.mass
+        state = -np.hstack((m.stiffness, m.damping)) * inv_m[:, None]
+        force = m.magnet.T * inv_m[:, None]
+        self.acc_state = np.vstack((state, m.sensor @ state))
+        self.acc_force = np.vstack((force, m.sensor @ force))
+        self.circuit = m.magnet_circuit
+        self.f0 = p.static_magnet_force_n
+        self.i0, self.z0, self.L0, self.R = p.nominal_current_a, p.nominal_gap_m, p.inductance_h, p.resistance_ohm
+        self.ki, self.kz = p.current_stiffness_n_a, p.gap_stiffness_n_m
+        self.nonlinear = p.nonlinear
+
+    def respond(self, y: np.ndarray, w_magnet: np.ndarray, w_sensor: np.ndarray, wdot_sensor: np.ndarray) -> VehicleResponse:
+        """:func:`respond`."""
+        q20 = y[: 2 * N_DOF]
+        di = y[2 * N_DOF :]
+        gaps = self.gap_map @ q20
+        dz = gaps[:N_MAGNETS] - w_magnet
+        if self.nonlinear:
+            one_a = 1.0 + di / self.i0
+            ratio = one_a.take(self.circuit) / (1.0 + dz / self.z0)
+            force = self.f0 * ratio * ratio
+        else:
+            force = self.f0 + self.ki * di.take(self.circuit) - self.kz * dz
+        acc = self.acc_state @ q20 - self.acc_force @ (force - self.f0)
+        return VehicleResponse(
+            qdd=acc[:N_DOF],
+            force=force,
+            magnet_gap=dz,
+            sensor_gap=gaps[N_MAGNETS : N_MAGNETS + N_CIRCUITS] - w_sensor,
+            sensor_gap_rate=gaps[N_MAGNETS + N_CIRCUITS :] - wdot_sensor,
+            sensor_acc=acc[N_DOF:],
+        )
+
+    def current_rate(self, di: np.ndarray, gap: np.ndarray, gap_rate: np.ndarray, dv: np.ndarray) -> np.ndarray:
+        """:func:`current_rate`."""
+        i0, z0, L0 = self.i0, self.z0, self.L0
+        if self.nonlinear:
+            one_b = 1.0 + gap / z0
+            return (i0 / z0) * (1.0 + di / i0) / one_b * gap_rate + one_b * (dv - self.R * di) / L0
+        return (i0 / z0) * gap_rate + (dv - self.R * di) / L0
+
+    def derivatives(self, y: np.ndarray, response: VehicleResponse, dv: np.ndarray, out: np.ndarray) -> None:
+        """:func:`derivatives` written into ``out`` (28,)."""
+        di = y[2 * N_DOF :]
+        out[:N_DOF] = y[N_DOF : 2 * N_DOF]
+        out[N_DOF : 2 * N_DOF] = response.qdd
+        out[2 * N_DOF :] = self.current_rate(di, response.sensor_gap, response.sensor_gap_rate, dv)
+
+
 def contact_magnets(magnet_gap: np.ndarray, p: VehicleParams) -> np.ndarray:
     """Indices of magnets whose total gap ``z0 + dz`` is <= 0 (they touch the rail)."""
     return np.flatnonzero(~(p.nominal_gap_m + magnet_gap > 0.0))
@@ -313,8 +387,31 @@ def advance(y: np.ndarray, u: VehicleInputs, dt: float, p: VehicleParams, n_subs
 
     Voltages and the surface follow straight lines through the step: ``voltage +
     voltage_rate*tau`` and ``w + wdot*tau`` (rates 0 hold the value). Returns the new
-    state (a new array).
+    state (a new array). Uses :class:`FastVehicle`; :func:`advance_reference` is the
+    same with :func:`respond` and :func:`derivatives`.
     """
+    h = dt / n_substeps
+    fast = p.fast
+
+    def rhs(yy: np.ndarray, tau: float) -> np.ndarray:
+        r = fast.respond(yy, u.w_magnet + u.wdot_magnet * tau, u.w_sensor + u.wdot_sensor * tau, u.wdot_sensor)
+        out = np.empty(STATE_SIZE)
+        fast.derivatives(yy, r, u.voltage + u.voltage_rate * tau, out)
+        return out
+
+    y = np.array(y, dtype=float)
+    for n in range(n_substeps):
+        tau = n * h
+        k1 = rhs(y, tau)
+        k2 = rhs(y + 0.5 * h * k1, tau + 0.5 * h)
+        k3 = rhs(y + 0.5 * h * k2, tau + 0.5 * h)
+        k4 = rhs(y + h * k3, tau + h)
+        y = y + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return y
+
+
+def advance_reference(y: np.ndarray, u: VehicleInputs, dt: float, p: VehicleParams, n_substeps: int = 1) -> np.ndarray:
+    """:func:`advance` with the straightforward :func:`respond` and :func:`derivatives`."""
     h = dt / n_substeps
 
     def rhs(yy: np.ndarray, tau: float) -> np.ndarray:

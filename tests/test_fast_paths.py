@@ -1,0 +1,161 @@
+"""The optimised paths (issue 7) give the same numbers as the straightforward ones.
+
+Each fast function in the model modules is checked against the readable reference it
+replaces in the engines and FMUs; the monolithic engine on the active spans is checked
+against the engine that integrates every span.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fmus.controller import maglev_controller_model as ctl
+from fmus.guideway import maglev_guideway_model as gw
+from fmus.vehicle import maglev_vehicle_model as veh
+from orchestrator.coupled import CoupledSystem
+from orchestrator.monolithic import run_monolithic
+from orchestrator.scenario import Scenario
+
+RNG = np.random.default_rng(7)
+
+
+def rel(a: np.ndarray, b: np.ndarray) -> float:
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    scale = np.abs(b).max()
+    return float(np.abs(a - b).max() / scale) if scale else float(np.abs(a).max())
+
+
+def test_irregularity_direct_evaluation_is_bit_identical_to_scipy() -> None:
+    x, z, _ = gw.standard_profile("KIMM02")
+    irr = gw.Irregularity(x, z, scale=1.3, fade_in_m=10.0)
+    for lo, hi in ((15.0, 990.0), (-5.0, 30.0), (995.0, 1010.0)):
+        xs = RNG.uniform(lo, hi, size=(200, 24))
+        fast, ref = irr(xs), irr.reference(xs)
+        assert np.array_equal(fast[0], ref[0]) and np.array_equal(fast[1], ref[1])
+    knots = np.r_[irr._breaks[20:40], irr._breaks[-1]]  # points exactly on breakpoints
+    assert all(np.array_equal(a, b) for a, b in zip(irr(knots), irr.reference(knots)))
+
+
+@pytest.mark.parametrize("em_model", ["nonlinear", "linear"])
+def test_fast_vehicle_matches_respond_and_current_rate(em_model: str) -> None:
+    p = veh.VehicleParams(em_model=em_model)
+    for _ in range(20):
+        y = RNG.normal(size=veh.STATE_SIZE) * np.r_[np.full(20, 1e-3), np.full(8, 0.5)]
+        w_m, w_s, wd_s, dv = RNG.normal(size=16) * 1e-3, RNG.normal(size=8) * 1e-3, RNG.normal(size=8) * 1e-2, RNG.normal(size=8)
+        ref = veh.respond(y, w_m, w_s, wd_s, p)
+        fast = p.fast.respond(y, w_m, w_s, wd_s)
+        for a, b in zip(fast, ref):
+            assert rel(a, b) < 1e-13
+        out = np.empty(veh.STATE_SIZE)
+        p.fast.derivatives(y, ref, dv, out)
+        assert rel(out, veh.derivatives(y, ref, dv, p)) < 1e-15
+
+
+def test_fused_controller_matches_derivatives_and_voltage() -> None:
+    ss = ctl.utm01_matrices(ctl.ControllerParams())
+    fused = ctl.fuse(ss)
+    x, acc, gap = RNG.normal(size=(8, 5)), RNG.normal(size=8), RNG.normal(size=8) * 1e-3
+    both = ctl.rates_and_voltage(x, acc, gap, fused)
+    y = ctl.measurements(acc, gap)
+    assert rel(both[:, :5], ctl.derivatives(x, y, ss)) < 1e-14
+    assert rel(both[:, 5], ctl.voltage(x, y, ss)) < 1e-14
+
+
+def test_active_shapes_match_modal_points() -> None:
+    p = gw.GuidewayParams(n_spans=6, monitor_span=4)
+    width = gw.window_width(9.375, p)
+    for x_rear in (-20.0, -3.0, 0.0, 24.9, 40.0, 141.0, 160.0):
+        x = x_rear + np.sort(RNG.uniform(0, 9.375, 24))
+        lo = gw.window_start(float(x.min()), width, p)
+        spans = gw.active_spans(lo, width, p)
+        shapes = gw.active_shapes(x, lo, len(spans), width, p)
+        pts = gw.modal_points(x, p)
+        q, qd = RNG.normal(size=p.state_shape), RNG.normal(size=p.state_shape)
+        qa, qda = q[spans].ravel(), qd[spans].ravel()
+        assert rel(shapes.phi @ qa, gw.girder_deflection(pts, q)) < 1e-14
+        assert rel(shapes.phi @ qda + 80.0 * (shapes.dphi @ qa), gw.girder_rate(pts, q, qd, 80.0)) < 1e-14
+        force = RNG.uniform(1e4, 2e4, 24)
+        assert rel(gw.active_modal_force(shapes.phi, force), gw.modal_force(pts, force, p)[spans].ravel()) < 1e-14
+
+
+def test_free_vibration_is_the_exact_modal_solution() -> None:
+    p = gw.GuidewayParams(n_spans=1)
+    q0, qd0 = RNG.normal(size=p.n_modes) * 1e-3, RNG.normal(size=p.n_modes) * 1e-2
+    q, qd = gw.free_vibration(q0, qd0, 0.05, p)
+    zero = np.zeros(16)
+    qr, qdr = gw.advance(q0[None], qd0[None], np.full(16, -100.0), 0.0, zero, zero, 0.05, p, n_substeps=8000)
+    assert rel(q, qr[0]) < 1e-8 and rel(qd, qdr[0]) < 1e-8  # the RK4 error at 6 us
+
+
+def test_fast_evaluate_matches_reference_on_the_active_spans() -> None:
+    sc = Scenario.from_dict({"guideway": {"n_spans": 8, "monitor_span": 3}, "run": {"run_length_m": 150.0}})
+    s = CoupledSystem(sc)
+    L = s.layout
+    g0, n_g = L.girder_q.start, L.girder_qd.start - L.girder_q.start
+    for t in (-0.1, 0.0, 0.05, 0.3, 0.61, 1.0, 1.7, 2.4):
+        y = RNG.normal(size=L.size) * 1e-4
+        fast, ref = s.evaluate(t, y), s.evaluate_reference(t, y)
+        index = s.geometry(t)[0]
+        sel = np.r_[np.arange(g0), g0 + index, g0 + n_g + index]
+        assert rel(fast[0][sel], ref[0][sel]) < 1e-13
+        for a, b in zip(fast[1], ref[1]):
+            assert rel(a, b) < 1e-13
+        assert rel(fast[2], ref[2]) < 1e-13
+        # every girder rate left out belongs to a span no point is on: ahead of the vehicle
+        # (at rest: zero rate) or behind it (held: its free vibration is not an output)
+        x = s.car_position(t) + s._offsets
+        loaded = set(np.floor(x[(x >= 0) & (x < sc.guideway_params().length_m)] / 25.0).astype(int))
+        active = set(index[:: s.guideway.n_modes] // s.guideway.n_modes)
+        assert loaded <= active and sc.guideway_params().monitor_span in active
+
+
+@pytest.mark.parametrize("em_model", ["nonlinear", "linear"])
+def test_monolithic_on_active_spans_matches_integrating_every_span(monkeypatch, em_model: str) -> None:
+    """The vehicle crosses four spans and leaves the monitored one: same time series."""
+    sc = Scenario.from_dict({"run": {"run_length_m": 75.0, "em_model": em_model}, "guideway": {"n_spans": 5, "monitor_span": 2}})
+    fast = run_monolithic(sc, progress=False)
+    monkeypatch.setattr(CoupledSystem, "evaluate", CoupledSystem.evaluate_reference)
+    monkeypatch.setattr(CoupledSystem, "support_crossings", _reference_crossings)
+    ref = run_monolithic(sc, progress=False)
+    assert fast.status == ref.status == "ok"
+    for key, data in ref.channels.items():
+        assert rel(fast.channels[key], data) < 1e-12, key
+
+
+def _reference_crossings(self: CoupledSystem, t0: float, t1: float) -> np.ndarray:
+    """CoupledSystem.support_crossings without its pre-check."""
+    if not self.guideway.modes_active:
+        return np.empty(0)
+    L, v = self.guideway.span_length_m, self.speed_m_s
+    x0 = self.car_position(t0) + self._offsets
+    first = np.floor(x0 / L) + 1.0
+    t = t0 + (first * L - x0) / v
+    return np.unique(t[(t < t1) & (first >= 0) & (first <= self.guideway.n_spans)])
+
+
+def test_vehicle_advance_matches_reference() -> None:
+    p = veh.VehicleParams()
+    u = veh.VehicleInputs(
+        *(RNG.normal(size=n) * s for n, s in ((8, 1.0), (8, 100.0), (16, 1e-3), (16, 1e-2), (8, 1e-3), (8, 1e-2)))
+    )
+    y = RNG.normal(size=veh.STATE_SIZE) * 1e-4
+    assert rel(veh.advance(y, u, 1e-3, p, 2), veh.advance_reference(y, u, 1e-3, p, 2)) < 1e-13
+
+
+@pytest.mark.parametrize("x_rear", [-8.0, -0.05, 20.0, 45.0, 70.0, 98.0, 130.0])
+def test_guideway_advance_on_active_spans_matches_every_span(x_rear: float) -> None:
+    """Loaded and monitored spans agree with integrating all spans; the others are held."""
+    p = gw.GuidewayParams(n_spans=5, monitor_span=1)
+    x0 = x_rear + np.linspace(0.0, 9.375, 16)
+    q, qd = RNG.normal(size=p.state_shape) * 1e-4, RNG.normal(size=p.state_shape) * 1e-3
+    f, fr = RNG.uniform(1.2e4, 1.4e4, 16), RNG.normal(size=16) * 1e4
+    fast = gw.advance(q, qd, x0, 83.3, f, fr, 2e-3, p, 2)
+    ref = gw.advance_reference(q, qd, x0, 83.3, f, fr, 2e-3, p, 2)
+    xs = np.concatenate((x0, x0 + 83.3 * 2e-3))
+    loaded = {int(s) for s in np.floor(xs[(xs >= 0) & (xs < p.length_m)] / p.span_length_m)} | {p.monitor_span}
+    for s in range(p.n_spans):
+        if s in loaded:
+            assert rel(fast[0][s], ref[0][s]) < 1e-13 and rel(fast[1][s], ref[1][s]) < 1e-13
+        else:
+            assert np.array_equal(fast[0][s], q[s]) or np.allclose(fast[0][s], ref[0][s], rtol=1e-13, atol=0)
