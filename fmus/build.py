@@ -57,6 +57,12 @@ SPECS: dict[str, FmuSpec] = {
     "controller": FmuSpec(
         "maglev_controller", HERE / "controller/maglev_controller_fmu.py", HERE / "controller/maglev_controller_model.py"
     ),
+    # an alternative controller with the same interface (issue 6): [cosim] controller_fmu = "pid"
+    "pid_controller": FmuSpec(
+        "maglev_pid_controller",
+        HERE / "controller_pid/maglev_pid_controller_fmu.py",
+        HERE / "controller_pid/maglev_pid_controller_model.py",
+    ),
 }
 
 # FMI 2.0 unit definitions: name -> exponents of the SI base units.
@@ -81,6 +87,11 @@ UNITS: dict[str, dict[str, int]] = {
     "V": {"kg": 1, "m": 2, "s": -3, "A": -1},
     "V/s": {"kg": 1, "m": 2, "s": -4, "A": -1},
     "Ohm": {"kg": 1, "m": 2, "s": -3, "A": -2},
+    # controller gains: volts per unit of the measured signal
+    "V/m": {"kg": 1, "m": 1, "s": -3, "A": -1},
+    "V.s/m": {"kg": 1, "m": 1, "s": -2, "A": -1},
+    "V.s2/m": {"kg": 1, "m": 1, "s": -1, "A": -1},
+    "V/(m.s)": {"kg": 1, "m": 1, "s": -4, "A": -1},
 }
 
 
@@ -94,10 +105,13 @@ def default_out_dir() -> Path:
     return Path.home() / ".cache" / "maglev-cosim" / "fmus"
 
 
-def fmu_paths(out_dir: Path | None = None) -> dict[str, Path]:
-    """``{"vehicle": .../maglev_vehicle.fmu, ...}`` (the files need not exist)."""
+CORE_FMUS = ("vehicle", "guideway", "controller")  # the coupled system; ensure_fmus() default
+
+
+def fmu_paths(out_dir: Path | None = None, keys: tuple[str, ...] | list[str] | None = None) -> dict[str, Path]:
+    """``{"vehicle": .../maglev_vehicle.fmu, ...}`` for ``keys`` (default: all SPECS; the files need not exist)."""
     out = Path(out_dir) if out_dir is not None else default_out_dir()
-    return {key: out / f"{spec.name}.fmu" for key, spec in SPECS.items()}
+    return {key: out / f"{SPECS[key].name}.fmu" for key in (keys or list(SPECS))}
 
 
 def is_stale(fmu: Path, spec: FmuSpec) -> bool:
@@ -253,15 +267,17 @@ def build_all(out_dir: Path | None = None, keys: list[str] | None = None) -> dic
     return {key: build_fmu(key, out) for key in (keys or list(SPECS))}
 
 
-def ensure_fmus(out_dir: Path | str | None = None) -> dict[str, Path]:
-    """Paths of the three FMUs, building those that are missing or older than their sources.
+def ensure_fmus(out_dir: Path | str | None = None, keys: tuple[str, ...] | list[str] = CORE_FMUS) -> dict[str, Path]:
+    """Paths of the FMUs ``keys`` (default the three of the coupled system; add
+    ``"pid_controller"`` for the PID controller FMU), building those that are missing or
+    older than their sources.
 
     The build runs in a subprocess: building imports the wrapper scripts, and a process
     that later loads the FMUs must import them from the FMUs' own resources, not find
     the repository copies already in ``sys.modules``. Returns
     ``{"vehicle": Path, "guideway": Path, "controller": Path}``.
     """
-    paths = fmu_paths(Path(out_dir) if out_dir is not None else None)
+    paths = fmu_paths(Path(out_dir) if out_dir is not None else None, keys)
     stale = [key for key, path in paths.items() if is_stale(path, SPECS[key])]
     if stale:
         out = paths[stale[0]].parent

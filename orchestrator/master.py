@@ -162,16 +162,24 @@ def scenario_parameters(scenario: Scenario) -> dict[str, dict[str, Any]]:
     return {"vehicle": vehicle, "guideway": guideway, "controller": controller}
 
 
+BUILT_CONTROLLERS = {"pid": "pid_controller"}  # [cosim] controller_fmu names of our own FMUs (fmus/build.py SPECS)
+
+
 def system_for_scenario(scenario: Scenario, fmu_dir: Path | None = None) -> SystemDescription:
     """The standard system: our three FMUs (built on first use), or a user's controller
-    FMU named in ``[cosim] controller_fmu`` (its parameters are left at their defaults)."""
-    from fmus.build import ensure_fmus
+    FMU named in ``[cosim] controller_fmu`` (its parameters are left at their defaults);
+    ``controller_fmu = "pid"`` names our built PID controller FMU."""
+    from fmus.build import CORE_FMUS, ensure_fmus
 
-    paths = ensure_fmus(fmu_dir)
-    params = scenario_parameters(scenario)
     user_controller = scenario.values["cosim"]["controller_fmu"]
+    built = (*CORE_FMUS, BUILT_CONTROLLERS[user_controller]) if user_controller in BUILT_CONTROLLERS else CORE_FMUS
+    paths = ensure_fmus(fmu_dir, built)
+    params = scenario_parameters(scenario)
     controller_path = paths["controller"]
-    if user_controller is not None:
+    if user_controller in BUILT_CONTROLLERS:
+        controller_path = paths[BUILT_CONTROLLERS[user_controller]]
+        params["controller"] = {}
+    elif user_controller is not None:
         controller_path = scenario.resolve(user_controller)
         if not controller_path.is_file():
             raise CosimError(f"[cosim] controller_fmu = {user_controller!r}: no such FMU file ({controller_path})")

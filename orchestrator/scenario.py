@@ -92,7 +92,12 @@ SCHEMA: dict[str, dict[str, tuple[type | tuple[type, ...], Any, Check | None, st
     "cosim": {
         "macro_step_s": (float, 0.001, lambda v: 0 < v <= 0.01, "a macro step in (0, 0.01] s"),
         "scheme": (str, "gauss-seidel", lambda v: v in ("jacobi", "gauss-seidel"), "'jacobi' or 'gauss-seidel'"),
-        "controller_fmu": (str, None, None, "a path to a controller FMU, relative to the scenario"),
+        "controller_fmu": (
+            str,
+            None,
+            None,
+            "a path to a controller FMU, relative to the scenario, or 'pid' (the project's PID controller FMU)",
+        ),
         "iterations": (int, 0, lambda v: 0 <= v <= 10, "a whole number of corrector passes in 0..10 (0 = none)"),
     },
 }
