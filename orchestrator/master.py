@@ -215,6 +215,7 @@ class FmuUnit:
         self.running = False  # set once initialisation is over
         self.failed = False  # an FMI call returned error or fatal
         self.parameters = spec.parameters
+        self._refs_cache: dict[tuple[int, ...], tuple[Any, Any, np.ndarray]] = {}
 
     # interface checks ------------------------------------------------------------------
     def require(self, var: str, causality: str, what: str) -> Any:
@@ -287,11 +288,27 @@ class FmuUnit:
     def refs(self, names: list[str]) -> list[int]:
         return [self.variables[n].valueReference for n in names]
 
+    def _buffers(self, refs: list[int]) -> tuple[Any, Any, np.ndarray]:
+        """ctypes value-reference and value arrays for a list of references, made once."""
+        key = tuple(refs)
+        buf = self._refs_cache.get(key)
+        if buf is None:
+            from fmpy.fmi2 import fmi2Real, fmi2ValueReference
+
+            vr = (fmi2ValueReference * len(refs))(*refs)
+            values = (fmi2Real * len(refs))()
+            buf = self._refs_cache[key] = (vr, values, np.frombuffer(values, dtype=float))
+        return buf
+
     def get(self, refs: list[int]) -> np.ndarray:
-        return np.asarray(self.call("getReal", refs), dtype=float)
+        vr, values, view = self._buffers(refs)
+        self.call("fmi2GetReal", self.slave.component, vr, len(refs), values)
+        return view.copy()
 
     def set(self, refs: list[int], values: np.ndarray) -> None:
-        self.call("setReal", refs, [float(x) for x in values])
+        vr, buf, view = self._buffers(refs)
+        view[:] = values
+        self.call("fmi2SetReal", self.slave.component, vr, len(refs), buf)
 
     def do_step(self, t: float, h: float) -> bool:
         """True if the step was taken; False if the FMU discarded it (e.g. contact)."""
@@ -449,6 +466,8 @@ class CoSimulation:
         self._vehicle_refs = {k: v.refs(names) for k, names in VEHICLE_CHANNELS.items()}
         self._voltage_refs = self.units["controller"].refs(_array("voltage", N_CIRCUITS))
         self._girder_refs = g.refs(["deflection_mid", "moment_mid"])
+        self._sample_plan = self._plan_sample()
+        self._fresh = False  # True right after exchange(): its values are the current outputs
         self.t = 0.0
 
     def start(self, t0: float = 0.0) -> None:
@@ -478,6 +497,7 @@ class CoSimulation:
                 dst.set(tr.secant_dst_refs, np.zeros(len(tr.secant_dst_refs)))
             moved[n] = values
         self._last_exchange = moved
+        self._fresh = True
         return moved
 
     def _set_secant_rates(
@@ -496,6 +516,7 @@ class CoSimulation:
         (divergence), or None."""
         t = self.t
         start_values = self._last_exchange
+        self._fresh = False
         states = {n: u.get_state() for n, u in self.units.items()} if self.iterations else {}
         failed = self._pass(t, h, start_values, first=True)
         for _ in range(self.iterations):
@@ -535,10 +556,63 @@ class CoSimulation:
         return None
 
     # sampling --------------------------------------------------------------------------------
+    def _sample_channels(self) -> dict[str, tuple[str, list[int]]]:
+        channels = {k: ("vehicle", refs) for k, refs in self._vehicle_refs.items()}
+        channels["voltage"] = ("controller", self._voltage_refs)
+        channels["girder"] = ("guideway", self._girder_refs)
+        return channels
+
+    def _plan_sample(self) -> tuple[dict[str, list[int]], dict[str, np.ndarray]]:
+        """Which sampled outputs the exchange has just read (and no later input of the same
+        exchange can have changed, by the declared dependencies), and which to read.
+
+        Returns the references to read per unit and, per channel, the positions of its
+        values in ``[moved values of transfer 0, 1, ..., then the direct reads]``.
+        """
+        deps = {name: u.direct_dependencies() for name, u in self.units.items()}
+        available: dict[tuple[str, int], int] = {}
+        offset = 0
+        for n, tr in enumerate(self.plan):
+            unit = self.units[tr.src]
+            by_ref = {v.valueReference: v for v in unit.variables.values()}
+            changed = set()  # inputs of this source that the rest of the exchange sets
+            for later in self.plan[n + 1 :]:
+                if later.dst == tr.src:
+                    changed |= set(later.dst_refs) | set(later.rate_dst_refs) | set(later.secant_dst_refs)
+            for k, ref in enumerate(tr.src_refs):
+                d = deps[tr.src].get(by_ref[ref].name)
+                d_refs = (
+                    {v.valueReference for v in unit.variables.values() if v.causality == "input"}
+                    if d is None
+                    else {unit.variables[name].valueReference for name in d}
+                )
+                if not (d_refs & changed):
+                    available.setdefault((tr.src, ref), offset + k)
+            offset += len(tr.src_refs)
+        direct: dict[str, list[int]] = {}
+        for unit, refs in self._sample_channels().values():
+            for ref in refs:
+                if (unit, ref) not in available and ref not in direct.setdefault(unit, []):
+                    direct[unit].append(ref)
+        for unit, refs in direct.items():
+            for k, ref in enumerate(refs):
+                available[(unit, ref)] = offset + k
+            offset += len(refs)
+        channels = self._sample_channels().items()
+        where = {key: np.array([available[(unit, r)] for r in refs], dtype=np.intp) for key, (unit, refs) in channels}
+        return direct, where
+
     def sample(self) -> Sample:
-        v = self.units["vehicle"]
-        values = {k: v.get(refs) for k, refs in self._vehicle_refs.items()}
-        girder = self.units["guideway"].get(self._girder_refs)
+        if self._fresh:  # right after an exchange: take what it read, read only the rest
+            direct, where = self._sample_plan
+            pool = np.concatenate(
+                [self._last_exchange[n] for n in range(len(self.plan))]
+                + [self.units[unit].get(refs) for unit, refs in direct.items() if refs]
+            )
+            values = {key: pool.take(idx) for key, idx in where.items()}
+        else:
+            values = {key: self.units[unit].get(refs) for key, (unit, refs) in self._sample_channels().items()}
+        girder = values["girder"]
         return Sample(
             airgap=values["airgap"],
             force=values["force"],
@@ -548,7 +622,7 @@ class CoSimulation:
             carbody_pitch_acc=float(values["carbody_pitch_acc"][0]),
             bogie_acc=values["bogie_acc"],
             current=values["current"],
-            voltage=self.units["controller"].get(self._voltage_refs),
+            voltage=values["voltage"],
             deflection_mid=float(girder[0]),
             moment_mid=float(girder[1]),
         )

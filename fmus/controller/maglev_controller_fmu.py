@@ -56,6 +56,11 @@ class MaglevController(Fmi2Slave):
         self._u = {name: np.zeros(N_CH) for name, _, _ in INPUTS}
         self._x = np.zeros((N_CH, model.N_ESTIMATOR))
         self._t = 0.0
+        # batched getReal/setReal (see get_real): value reference -> channel of an input / the voltage
+        self._in_slot: dict[int, tuple[str, int]] = {}
+        self._voltage_slot: dict[int, int] = {}
+        self._get_plans: dict[tuple[int, ...], np.ndarray | None] = {}
+        self._set_plans: dict[tuple[int, ...], list | None] = {}
         self._register()
 
     # --- variable registration --------------------------------------------------------
@@ -96,6 +101,7 @@ class MaglevController(Fmi2Slave):
                     setter=set_in,
                 )
                 self._add(var, unit)
+                self._in_slot[var.value_reference] = (name, i)
         for i in range(N_CH):
             var = Real(
                 f"voltage[{i + 1}]",
@@ -104,6 +110,31 @@ class MaglevController(Fmi2Slave):
                 getter=lambda i=i: float(self._voltage()[i]),
             )
             self._add(var, "V")
+            self._voltage_slot[var.value_reference] = i
+
+    # --- batched getReal / setReal ------------------------------------------------------
+    # pythonfmu calls one Python getter (setter) per variable; these serve a list of voltages
+    # (inputs) with one array operation, same floats. Any other list goes the per-variable way.
+    def get_real(self, vrs: list[int]) -> list[float]:
+        key = tuple(vrs)
+        plan = self._get_plans.get(key, False)
+        if plan is False:
+            ok = all(vr in self._voltage_slot for vr in vrs)
+            plan = self._get_plans[key] = np.array([self._voltage_slot[vr] for vr in vrs], dtype=np.intp) if ok else None
+        if plan is None:
+            return super().get_real(vrs)
+        return self._voltage().take(plan).tolist()
+
+    def set_real(self, vrs: list[int], values: list[float]) -> None:
+        key = tuple(vrs)
+        plan = self._set_plans.get(key, False)
+        if plan is False:
+            plan = self._set_plans[key] = _group_plan(vrs, self._in_slot)
+        if plan is None:
+            return super().set_real(vrs, values)
+        vals = np.asarray(values, dtype=float)
+        for name, idx, pos in plan:
+            self._u[name][idx] = vals[pos]
 
     # --- model evaluation ---------------------------------------------------------------
     def state_space(self) -> model.StateSpace:
@@ -188,3 +219,16 @@ def parameter_problems(par: dict[str, float]) -> list[str]:
     except ValueError as exc:
         return str(exc).split("; ")
     return []
+
+
+def _group_plan(vrs: list[int], slots: dict[int, tuple[str, int]]) -> list | None:
+    """``[(array, indices, positions in vrs)]`` of the inputs ``vrs`` (None: not all are inputs)."""
+    if not all(vr in slots for vr in vrs):
+        return None
+    groups: dict[str, tuple[list[int], list[int]]] = {}
+    for pos, vr in enumerate(vrs):
+        array, i = slots[vr]
+        idx, where = groups.setdefault(array, ([], []))
+        idx.append(i)
+        where.append(pos)
+    return [(a, np.array(i, dtype=np.intp), np.array(w, dtype=np.intp)) for a, (i, w) in groups.items()]

@@ -36,6 +36,17 @@ DEFAULT_MAGNET_REL_M = tuple(a + e for a in _BOGIES for e in (-0.9375, -0.3125, 
 DEFAULT_SENSOR_REL_M = tuple(a + s for a in _BOGIES for s in (-0.625, 0.625))
 DEFAULT_X_CAR0_M = -3.0 - max(DEFAULT_MAGNET_REL_M)  # front magnet 3 m before the first span
 NAMED_PROFILES = {**model.ROUGHNESS_SCALES, "NONE": 0.0}
+# real outputs in the order of the flat vector that get_real serves lists of outputs from
+FLAT_SIZES = {
+    "w_magnet": N_LOADS,
+    "wdot_magnet": N_LOADS,
+    "w_sensor": N_POINTS,
+    "wdot_sensor": N_POINTS,
+    "x_magnet": N_LOADS,
+    "x_sensor": N_POINTS,
+    "deflection_mid": 1,
+    "moment_mid": 1,
+}
 
 
 def substeps(step_s: float, max_substep_s: float) -> int:
@@ -80,6 +91,11 @@ class MaglevGuideway(Fmi2Slave):
         self._t0 = 0.0
         self._t = 0.0
         self._out: dict[str, np.ndarray] | None = None
+        # batched getReal/setReal (see get_real): value reference -> place in the outputs / inputs
+        self._out_slot: dict[int, tuple[str, int | None]] = {}
+        self._in_slot: dict[int, tuple[str, int]] = {}
+        self._get_plans: dict[tuple[int, ...], np.ndarray | None] = {}
+        self._set_plans: dict[tuple[int, ...], list | None] = {}
         self._register()
 
     # --- variable registration --------------------------------------------------------
@@ -142,6 +158,7 @@ class MaglevGuideway(Fmi2Slave):
                     setter=set_in,
                 )
                 self._add(var, unit)
+                self._in_slot[var.value_reference] = (arr, i)
 
         outputs = [
             ("w_magnet", N_LOADS, "m", "surface displacement (girder deflection + irregularity) under the magnet, down +"),
@@ -162,7 +179,38 @@ class MaglevGuideway(Fmi2Slave):
             value = self._outputs()[key]
             return float(value if index is None else value[index])
 
-        self._add(Real(name, causality=Fmi2Causality.output, description=text, getter=get), unit)
+        var = Real(name, causality=Fmi2Causality.output, description=text, getter=get)
+        self._add(var, unit)
+        self._out_slot[var.value_reference] = (key, index)
+
+    # --- batched getReal / setReal ------------------------------------------------------
+    # pythonfmu calls one Python getter (setter) per variable; a master moves dozens of values
+    # per step. These serve a list of outputs (inputs) with one array operation; the values
+    # are the same floats the getters return. Any other list goes the per-variable way.
+    def get_real(self, vrs: list[int]) -> list[float]:
+        key = tuple(vrs)
+        plan = self._get_plans.get(key, False)
+        if plan is False:
+            offsets = dict(zip(FLAT_SIZES, np.cumsum([0, *FLAT_SIZES.values()])[:-1].tolist()))
+            plan = self._get_plans[key] = _flat_plan(vrs, self._out_slot, offsets)
+        if plan is None:
+            return super().get_real(vrs)
+        out = self._outputs()
+        flat = out.get("_flat")
+        if flat is None:
+            flat = out["_flat"] = np.concatenate([np.atleast_1d(out[k]) for k in FLAT_SIZES]).astype(float)
+        return flat.take(plan).tolist()
+
+    def set_real(self, vrs: list[int], values: list[float]) -> None:
+        key = tuple(vrs)
+        plan = self._set_plans.get(key, False)
+        if plan is False:
+            plan = self._set_plans[key] = _group_plan(vrs, self._in_slot)
+        if plan is None:
+            return super().set_real(vrs, values)
+        vals = np.asarray(values, dtype=float)
+        for array, idx, pos in plan:
+            getattr(self, array)[idx] = vals[pos]
 
     # --- model evaluation ---------------------------------------------------------------
     def setup(self) -> GuidewaySetup:
@@ -333,7 +381,16 @@ def build_setup(par: dict[str, Any], profile_dir: Path) -> GuidewaySetup:
 def guideway_outputs(q: np.ndarray, qd: np.ndarray, x_car_m: float, s: GuidewaySetup) -> dict[str, np.ndarray]:
     """Every FMU output from the modal state at car-centre position ``x_car_m`` [m]."""
     x = x_car_m + np.concatenate((s.magnet_rel_m, s.sensor_rel_m))
-    surf = model.surface(model.modal_points(x, s.params), x, q, qd, s.speed_m_s, s.irregularity)
+    p = s.params
+    if p.modes_active:  # model.surface on the spans under the points (the same numbers: tests)
+        x_min = float(x.min())
+        width = model.window_width(float(x.max()) - x_min, p)
+        lo = model.window_start(x_min, width, p)
+        shapes = model.active_shapes(x, lo, width, width, p)
+        zr, dzr = s.irregularity(x)
+        surf = model.active_surface(shapes, q[lo : lo + width].ravel(), qd[lo : lo + width].ravel(), s.speed_m_s, zr, dzr)
+    else:
+        surf = model.surface(model.modal_points(x, p), x, q, qd, s.speed_m_s, s.irregularity)
     return {
         "w_magnet": surf.w[:N_LOADS],
         "wdot_magnet": surf.wdot[:N_LOADS],
@@ -344,3 +401,23 @@ def guideway_outputs(q: np.ndarray, qd: np.ndarray, x_car_m: float, s: GuidewayS
         "deflection_mid": np.float64(model.midspan_deflection(q, s.params)),
         "moment_mid": np.float64(model.midspan_moment(q, s.params)),
     }
+
+
+def _flat_plan(vrs: list[int], slots: dict[int, tuple[str, int | None]], offsets: dict[str, int]) -> np.ndarray | None:
+    """Positions in the flat output vector of the outputs ``vrs`` (None: not all are outputs)."""
+    if not all(vr in slots for vr in vrs):
+        return None
+    return np.array([offsets[k] + (i or 0) for k, i in (slots[vr] for vr in vrs)], dtype=np.intp)
+
+
+def _group_plan(vrs: list[int], slots: dict[int, tuple[str, int]]) -> list | None:
+    """``[(array, indices, positions in vrs)]`` of the inputs ``vrs`` (None: not all are inputs)."""
+    if not all(vr in slots for vr in vrs):
+        return None
+    groups: dict[str, tuple[list[int], list[int]]] = {}
+    for pos, vr in enumerate(vrs):
+        array, i = slots[vr]
+        idx, where = groups.setdefault(array, ([], []))
+        idx.append(i)
+        where.append(pos)
+    return [(a, np.array(i, dtype=np.intp), np.array(w, dtype=np.intp)) for a, (i, w) in groups.items()]

@@ -83,6 +83,11 @@ class MaglevVehicle(Fmi2Slave):
         self._t0 = 0.0
         self._t = 0.0
         self._out: dict[str, np.ndarray] | None = None
+        # batched getReal/setReal (see get_real): value reference -> place in the outputs / inputs
+        self._out_slot: dict[int, tuple[str, int | None]] = {}
+        self._in_slot: dict[int, tuple[str, int]] = {}
+        self._get_plans: dict[tuple[int, ...], np.ndarray | None] = {}
+        self._set_plans: dict[tuple[int, ...], list | None] = {}
         self._register_parameters()
         self._register_inputs()
         self._register_outputs()
@@ -135,6 +140,7 @@ class MaglevVehicle(Fmi2Slave):
                 setter=set_in,
             )
             self._add(var, unit)
+            self._in_slot[var.value_reference] = (array, i)
 
     def _register_inputs(self) -> None:
         self._add_input_array("voltage", "voltage", N_CIR, "V", "voltage deviation applied to circuit")
@@ -149,7 +155,45 @@ class MaglevVehicle(Fmi2Slave):
             value = self._outputs()[key]
             return float(value if index is None else value[index])
 
-        self._add(Real(name, causality=Fmi2Causality.output, description=text, getter=get), unit)
+        var = Real(name, causality=Fmi2Causality.output, description=text, getter=get)
+        self._add(var, unit)
+        self._out_slot[var.value_reference] = (key, index)
+
+    # --- batched getReal / setReal ------------------------------------------------------
+    # pythonfmu calls one Python getter (setter) per variable; a master moves dozens of values
+    # per step. These serve a list of outputs (inputs) with one array operation; the values
+    # are the same floats the getters return. Any other list goes the per-variable way.
+    def get_real(self, vrs: list[int]) -> list[float]:
+        key = tuple(vrs)
+        plan = self._get_plans.get(key, False)
+        if plan is False:
+            plan = self._get_plans[key] = _flat_plan(vrs, self._out_slot, self._flat_layout())
+        if plan is None:
+            return super().get_real(vrs)
+        out = self._outputs()
+        flat = out.get("_flat")
+        if flat is None:
+            flat = out["_flat"] = np.concatenate([np.atleast_1d(out[k]) for k in FLAT_OUTPUTS]).astype(float)
+        return flat.take(plan).tolist()
+
+    def set_real(self, vrs: list[int], values: list[float]) -> None:
+        key = tuple(vrs)
+        plan = self._set_plans.get(key, False)
+        if plan is False:
+            plan = self._set_plans[key] = _group_plan(vrs, self._in_slot)
+        if plan is None:
+            return super().set_real(vrs, values)
+        vals = np.asarray(values, dtype=float)
+        for array, idx, pos in plan:
+            getattr(self._u, array)[idx] = vals[pos]
+        self._out = None  # outputs have direct feedthrough from these inputs
+
+    def _flat_layout(self) -> dict[str, int]:
+        offsets, n = {}, 0
+        for k in FLAT_OUTPUTS:
+            offsets[k] = n
+            n += FLAT_SIZES[k]
+        return offsets
 
     def _register_outputs(self) -> None:
         arrays = [
@@ -259,6 +303,42 @@ class MaglevVehicle(Fmi2Slave):
 
 
 INPUT_ARRAYS = ("voltage", "voltage_rate", "w_magnet", "wdot_magnet", "w_sensor", "wdot_sensor")
+# real outputs in the order of the flat vector that get_real serves lists of outputs from
+FLAT_SIZES = {
+    "force": N_MAG,
+    "force_rate": N_MAG,
+    "x_magnet": N_MAG,
+    "airgap": N_MAG,
+    "x_sensor": N_CIR,
+    "gap": N_CIR,
+    "gap_rate": N_CIR,
+    "acc": N_CIR,
+    "current": N_CIR,
+    "bogie_acc": N_BOG,
+    "carbody_acc": 1,
+    "carbody_pitch_acc": 1,
+}
+FLAT_OUTPUTS = tuple(FLAT_SIZES)
+
+
+def _flat_plan(vrs: list[int], slots: dict[int, tuple[str, int | None]], offsets: dict[str, int]) -> np.ndarray | None:
+    """Positions in the flat output vector of the outputs ``vrs`` (None: not all are outputs)."""
+    if not all(vr in slots for vr in vrs):
+        return None
+    return np.array([offsets[k] + (i or 0) for k, i in (slots[vr] for vr in vrs)], dtype=np.intp)
+
+
+def _group_plan(vrs: list[int], slots: dict[int, tuple[str, int]]) -> list | None:
+    """``[(array, indices, positions in vrs)]`` of the inputs ``vrs`` (None: not all are inputs)."""
+    if not all(vr in slots for vr in vrs):
+        return None
+    groups: dict[str, tuple[list[int], list[int]]] = {}
+    for pos, vr in enumerate(vrs):
+        array, i = slots[vr]
+        idx, where = groups.setdefault(array, ([], []))
+        idx.append(i)
+        where.append(pos)
+    return [(a, np.array(i, dtype=np.intp), np.array(w, dtype=np.intp)) for a, (i, w) in groups.items()]
 
 
 def build_params(par: dict[str, Any]) -> model.VehicleParams:
@@ -290,9 +370,9 @@ def parameter_problems(par: dict[str, Any]) -> list[str]:
 def vehicle_outputs(y: np.ndarray, u: model.VehicleInputs, x_car_m: float, p: model.VehicleParams) -> dict[str, np.ndarray]:
     """Every FMU output from state ``y``, inputs ``u`` and car-centre position [m]."""
     m = p.matrices
-    r = model.respond(y, u.w_magnet, u.w_sensor, u.wdot_sensor, p)
+    r = p.fast.respond(y, u.w_magnet, u.w_sensor, u.wdot_sensor)  # = model.respond (tests)
     q, qd, di = model.split_state(y)
-    didt = model.current_rate(di, r.sensor_gap, r.sensor_gap_rate, u.voltage, p)
+    didt = p.fast.current_rate(di, r.sensor_gap, r.sensor_gap_rate, u.voltage)
     airgap_rate = m.magnet @ qd - u.wdot_magnet
     contact = model.contact_magnets(r.magnet_gap, p)
     return {

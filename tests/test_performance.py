@@ -159,3 +159,71 @@ def test_guideway_advance_on_active_spans_matches_every_span(x_rear: float) -> N
             assert rel(fast[0][s], ref[0][s]) < 1e-13 and rel(fast[1][s], ref[1][s]) < 1e-13
         else:
             assert np.array_equal(fast[0][s], q[s]) or np.allclose(fast[0][s], ref[0][s], rtol=1e-13, atol=0)
+
+
+@pytest.fixture
+def fmu_scripts_in_process(monkeypatch):
+    """Import the FMU scripts here, and forget them (and the model modules they import by
+    their bare names) afterwards, so that FMUs loaded later import their own copies."""
+    import sys
+
+    monkeypatch.setattr(sys, "path", list(sys.path))
+    before = set(sys.modules)
+    yield
+    for name in set(sys.modules) - before:
+        if name.startswith(
+            ("maglev_", "fmus.vehicle.maglev_vehicle_fmu", "fmus.guideway.maglev_guideway_fmu")
+        ) or name.startswith("fmus.controller.maglev_controller_fmu"):
+            del sys.modules[name]
+
+
+def test_fmu_batched_get_and_set_match_the_per_variable_calls(fmu_scripts_in_process) -> None:
+    """The FMUs' batched getReal/setReal serve the same floats as pythonfmu's per-variable
+    getters and setters; the guideway's outputs on the active spans match model.surface."""
+    from pythonfmu import Fmi2Slave
+
+    from fmus.controller.maglev_controller_fmu import MaglevController
+    from fmus.guideway import maglev_guideway_fmu as gfmu
+    from fmus.vehicle.maglev_vehicle_fmu import MaglevVehicle
+
+    for cls in (MaglevVehicle, gfmu.MaglevGuideway, MaglevController):
+        a, b = cls(instance_name="a"), cls(instance_name="b")
+        for unit in (a, b):
+            unit.setup_experiment(0.0)
+            unit.exit_initialization_mode()
+        inputs = [v.value_reference for v in a.vars.values() if v.causality.name == "input"]
+        outputs = [v.value_reference for v in a.vars.values() if v.causality.name == "output" and type(v).__name__ == "Real"]
+        values = (RNG.normal(size=len(inputs)) * 1e-3).tolist()
+        a.set_real(inputs, values)
+        Fmi2Slave.set_real(b, inputs, values)
+        assert Fmi2Slave.get_real(a, inputs) == Fmi2Slave.get_real(b, inputs)
+        for unit in (a, b):
+            unit.do_step(0.0, 1e-3)
+        assert a.get_real(outputs) == Fmi2Slave.get_real(a, outputs) == Fmi2Slave.get_real(b, outputs)
+        assert a.get_real(outputs[::-3]) == Fmi2Slave.get_real(b, outputs[::-3])
+    setup = gfmu.build_setup({**gfmu.MaglevGuideway(instance_name="c")._par, "n_spans": 4}, gw.PROFILE_DIR)
+    q, qd = RNG.normal(size=(4, 5)) * 1e-3, RNG.normal(size=(4, 5)) * 1e-2
+    for x_car in (-10.0, 5.0, 30.0, 97.0, 120.0):
+        out = gfmu.guideway_outputs(q, qd, x_car, setup)
+        x = x_car + np.concatenate((setup.magnet_rel_m, setup.sensor_rel_m))
+        ref = gw.surface(gw.modal_points(x, setup.params), x, q, qd, setup.speed_m_s, setup.irregularity)
+        assert rel(np.r_[out["w_magnet"], out["w_sensor"]], ref.w) < 1e-13
+        assert rel(np.r_[out["wdot_magnet"], out["wdot_sensor"]], ref.wdot) < 1e-13
+
+
+def test_cosim_sample_reuses_exchanged_values_exactly(monkeypatch) -> None:
+    """sample() after an exchange takes what the exchange read: same floats as reading all."""
+    from orchestrator import master
+
+    sc = Scenario.from_dict({"run": {"run_length_m": 6.0}})
+    fast = master.run_cosim(sc, progress=False)
+    original = master.CoSimulation.sample
+
+    def read_everything(self: master.CoSimulation) -> object:
+        self._fresh = False
+        return original(self)
+
+    monkeypatch.setattr(master.CoSimulation, "sample", read_everything)
+    ref = master.run_cosim(sc, progress=False)
+    for key, data in ref.channels.items():
+        assert np.array_equal(fast.channels[key], data), key
