@@ -29,7 +29,7 @@ run whose ``summary.json`` matches the run's fingerprint (scenario values + engi
 
 Execution is pluggable: :func:`execute_runs` takes the run specs and any
 :class:`concurrent.futures.Executor` (a process pool here; a Dask ``Client.get_executor()``
-would do for a later ``--scheduler`` option, since the parent process writes all files).
+is used by the ``--scheduler`` option, since the parent process writes all files).
 """
 
 from __future__ import annotations
@@ -414,13 +414,43 @@ def default_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+class DaskExecutor(Executor):
+    """The tasks go to a Dask distributed cluster (``distributed.Client(address)``); the
+    futures are concurrent.futures ones, so :func:`execute_runs` works unchanged."""
+
+    def __init__(self, address: str) -> None:
+        try:
+            from distributed import Client
+        except ImportError:
+            raise ScenarioError("--scheduler needs Dask: pip install 'maglev-cosim[dask]'") from None
+        try:
+            self.client = Client(address)
+        except (OSError, TimeoutError, ValueError) as exc:
+            raise ScenarioError(f"--scheduler {address!r}: cannot reach the Dask scheduler: {exc}") from None
+        self._executor = self.client.get_executor(pure=False)  # every run is a task of its own
+        self._submitted: list[Future] = []
+
+    def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Future:
+        future = self._executor.submit(fn, *args, **kwargs)
+        self._submitted.append(future)
+        return future
+
+    def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
+        if cancel_futures:
+            for future in self._submitted:
+                future.cancel()
+        self._executor.shutdown(wait=wait)
+        self.client.close()
+
+
 def make_executor(workers: int | None = None, scheduler: str | None = None) -> Executor:
     """A process pool of ``workers`` (default: all cores); 1 worker runs in this process.
 
-    ``scheduler`` is reserved for a Dask address (``distributed.Client(scheduler).get_executor()``).
+    ``scheduler``: the address of a Dask scheduler (e.g. ``tcp://10.0.0.5:8786``); the runs
+    go to its workers instead, and ``workers`` is ignored.
     """
     if scheduler is not None:
-        raise ScenarioError(f"--scheduler {scheduler!r}: distributed execution (Dask) is not implemented yet")
+        return DaskExecutor(scheduler)
     workers = workers or default_workers()
     if workers < 1:
         raise ScenarioError(f"--workers {workers!r}: allowed: a whole number >= 1")
@@ -779,7 +809,7 @@ def cmd_sweep(args: Any) -> int:
 
     sweep = load_sweep(args.sweep)
     out = Path(args.out) if args.out else Path("results") / "sweeps" / sweep.name
-    executor = make_executor(args.workers)
+    executor = make_executor(args.workers, args.scheduler)
     try:
         summaries = run_sweep(sweep, out, engine=args.engine, executor=executor, progress=not args.quiet)
     finally:
@@ -792,7 +822,7 @@ def cmd_stability(args: Any) -> int:
 
     sweep = load_sweep(args.sweep)
     out = Path(args.out) if args.out else Path("results") / "sweeps" / sweep.name
-    executor = make_executor(args.workers)
+    executor = make_executor(args.workers, args.scheduler)
     try:
         rows = run_stability(sweep, out, engine=args.engine, executor=executor, progress=not args.quiet)
     finally:
@@ -808,6 +838,7 @@ def add_sweep_parser(sub: Any) -> None:
     sweep = sub.add_parser("sweep", help="run a parametric sweep (grid of scenarios) on all cores, resumable")
     sweep.add_argument("sweep", help="sweep TOML file (e.g. scenarios/sweeps/fig9.toml)")
     sweep.add_argument("--workers", type=int, help="parallel worker processes (default: all cores; 1 = in this process)")
+    sweep.add_argument("--scheduler", metavar="ADDRESS", help="run on a Dask distributed cluster (scheduler address)")
     sweep.add_argument("--out", help="output folder (default results/sweeps/<sweep name>)")
     sweep.add_argument("--engine", help="engine for every run (default: the sweep file's, else the default engine)")
     sweep.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -816,6 +847,7 @@ def add_sweep_parser(sub: Any) -> None:
     stab = sub.add_parser("stability", help="bisect the speed at which each case first diverges (stability map)")
     stab.add_argument("sweep", nargs="?", default=str(DEFAULT_STABILITY_FILE), help="stability TOML file with [bisect]")
     stab.add_argument("--workers", type=int, help="parallel worker processes (default: all cores)")
+    stab.add_argument("--scheduler", metavar="ADDRESS", help="run on a Dask distributed cluster (scheduler address)")
     stab.add_argument("--out", help="output folder (default results/sweeps/<file name>)")
     stab.add_argument("--engine", help="engine for every run")
     stab.add_argument("--quiet", action="store_true", help="no progress bar")
