@@ -33,7 +33,7 @@ def _load(path: str, em: str | None, args: argparse.Namespace | None = None) -> 
 
 
 def _add_cosim_options(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--scheme", choices=["jacobi", "gauss-seidel"], help="co-simulation coupling scheme")
+    parser.add_argument("--scheme", choices=["gauss-seidel", "jacobi", "jacobi-plain"], help="co-simulation coupling scheme")
     parser.add_argument("--macro-step", type=float, help="co-simulation macro step [s] (default 0.001)")
     parser.add_argument("--iterations", type=int, help="corrector passes per macro step with state rollback (default 0)")
 

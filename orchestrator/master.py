@@ -19,6 +19,12 @@ how outputs connect to inputs by variable name. The master
      the secant rate ``(u(t+h) - u(t)) / h`` of its source's new output, so it follows the
      source's actual path through the step instead of an extrapolation.
 
+   * ``jacobi-plain``: Jacobi as generic fixed-step masters do it (fmpy's SSP simulator,
+     libcosim): after the step every output is read at once and only then written to the
+     inputs, so outputs with direct feedthrough (the vehicle's ``acc``, ``gap`` and forces
+     depend on the surface) are passed on as computed from the *previous* inputs. Kept to
+     compare with those tools; it is far less accurate here (docs/own_controller.md).
+
    Optionally ``iterations`` corrector passes roll every unit back to ``t`` (FMU state
    get/set) and repeat the step with the secant rates of *all* coupling signals from the
    previous pass (a fixed-point iteration on the coupling).
@@ -40,7 +46,7 @@ from orchestrator.coupled import Sample
 from orchestrator.results import Divergence, Recorder, RunResult, find_divergence
 from orchestrator.scenario import Scenario, ScenarioError
 
-SCHEMES = ("jacobi", "gauss-seidel")
+SCHEMES = ("gauss-seidel", "jacobi", "jacobi-plain")
 N_MAGNETS, N_CIRCUITS, N_BOGIES = 16, 8, 4
 
 
@@ -473,6 +479,8 @@ class CoSimulation:
     def start(self, t0: float = 0.0) -> None:
         for unit in self.units.values():
             unit.start(t0)
+        if self.iterations and self.scheme == "jacobi-plain":
+            raise CosimError("[cosim] iterations need a consistent-point scheme, not 'jacobi-plain'")
         if self.iterations and not all(u.can_roll_back for u in self.units.values()):
             names = [n for n, u in self.units.items() if not u.can_roll_back]
             raise CosimError(f"[cosim] iterations need FMU state get/set, which {names} do not support")
@@ -509,12 +517,44 @@ class CoSimulation:
             rate = (end_values[n] - start_values[n])[tr.rate_index] / h
             self.units[tr.dst].set(tr.secant_dst_refs, rate)
 
+    def exchange_after_step(self) -> None:
+        """The ``jacobi-plain`` exchange: read every connected output first, then set the
+        inputs (no output is re-read after its own inputs change)."""
+        snapshot = []
+        for tr in self.plan:
+            src = self.units[tr.src]
+            snapshot.append((tr, src.get(tr.src_refs), src.get(tr.rate_src_refs) if tr.rate_src_refs else None))
+        for tr, values, rates in snapshot:
+            dst = self.units[tr.dst]
+            dst.set(tr.dst_refs, values)
+            if rates is not None:
+                dst.set(tr.rate_dst_refs, rates)
+            elif tr.secant_dst_refs:
+                dst.set(tr.secant_dst_refs, np.zeros(len(tr.secant_dst_refs)))
+        self._last_exchange = {n: values for n, (_tr, values, _r) in enumerate(snapshot)}
+        self._fresh = False  # the sample plan assumes a consistent-point exchange
+
+    def communication_point(self, first: bool) -> Sample:
+        """Exchange at the current communication point and return the sample there.
+
+        Consistent-point schemes exchange first (outputs then match states and inputs);
+        ``jacobi-plain`` records what the units output right after their step, as the
+        generic masters do, then exchanges.
+        """
+        if self.scheme == "jacobi-plain" and not first:
+            sample = self.sample()
+            self.exchange_after_step()
+            return sample
+        self.exchange()
+        return self.sample()
+
     # stepping --------------------------------------------------------------------------------
-    def macro_step(self, h: float) -> str | None:
-        """Advance every unit from t to t + h, starting from the consistent point that the
-        last :meth:`exchange` made. Returns the name of a unit that discarded the step
-        (divergence), or None."""
-        t = self.t
+    def macro_step(self, h: float, t: float | None = None) -> str | None:
+        """Advance every unit from t to t + h, starting from the communication point that the
+        last exchange made. Returns the name of a unit that discarded the step (divergence),
+        or None. ``t`` (default: the end of the previous step) lets a caller use exact
+        communication times ``k h`` instead of a running sum."""
+        t = self.t if t is None else t
         start_values = self._last_exchange
         self._fresh = False
         states = {n: u.get_state() for n, u in self.units.items()} if self.iterations else {}
@@ -532,7 +572,7 @@ class CoSimulation:
         return failed
 
     def _pass(self, t: float, h: float, start_values: dict[int, np.ndarray], first: bool) -> str | None:
-        if self.scheme == "jacobi" or not first:
+        if self.scheme != "gauss-seidel" or not first:
             for name in self.system.step_order:
                 if not self.units[name].do_step(t, h):
                     return name
@@ -661,18 +701,16 @@ def run_cosim(
         ) as bar:
             for step in range(n + 1):
                 t = step * h
-                cosim.exchange()  # consistent point at t: outputs now match states and inputs
-                sample = cosim.sample()
+                sample = cosim.communication_point(first=step == 0)
                 recorder.add(t, sample)
                 x_car = scenario.start_x_m + scenario.speed_m_s * t
                 divergence = find_divergence(t, sample, np.zeros(1), scenario, x_car)
                 if divergence is not None or step == n:
                     break
-                failed = cosim.macro_step(h)
+                failed = cosim.macro_step(h, t)
                 if failed:  # record the state the failing step left, then stop
                     t1 = t + h
-                    cosim.exchange()
-                    last = cosim.sample()
+                    last = cosim.communication_point(first=False)
                     recorder.add(t1, last)
                     x_car = scenario.start_x_m + scenario.speed_m_s * t1
                     divergence = find_divergence(t1, last, np.zeros(1), scenario, x_car) or Divergence(

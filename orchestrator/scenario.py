@@ -91,7 +91,12 @@ SCHEMA: dict[str, dict[str, tuple[type | tuple[type, ...], Any, Check | None, st
     },
     "cosim": {
         "macro_step_s": (float, 0.001, lambda v: 0 < v <= 0.01, "a macro step in (0, 0.01] s"),
-        "scheme": (str, "gauss-seidel", lambda v: v in ("jacobi", "gauss-seidel"), "'jacobi' or 'gauss-seidel'"),
+        "scheme": (
+            str,
+            "gauss-seidel",
+            lambda v: v in ("gauss-seidel", "jacobi", "jacobi-plain"),
+            "'gauss-seidel', 'jacobi' or 'jacobi-plain'",
+        ),
         "controller_fmu": (
             str,
             None,

@@ -12,8 +12,9 @@ definitions and a ``DefaultExperiment``. The FMUs go into ``resources/``.
 Other masters read the outputs right after ``doStep``, before the new inputs arrive (fmpy's
 ``simulate_ssp`` and libcosim's fixed-step algorithm do). With direct feedthrough
 (vehicle ``w -> acc, gap``, controller ``acc -> voltage``) that is a different scheme from
-our Jacobi, which exchanges at the consistent point; :func:`run_outputs_after_step` runs
-that scheme on our own FMU layer, to check the other tools against (docs/own_controller.md).
+our Jacobi, which exchanges at the consistent point. The master runs that scheme too
+(``scheme = "jacobi-plain"``); :func:`run_outputs_after_step` records it output by output,
+to check the other tools against (docs/own_controller.md).
 """
 
 from __future__ import annotations
@@ -287,7 +288,8 @@ def simulate_with_fmpy(ssp: Path | str, stop_time_s: float, step_s: float) -> di
 def run_outputs_after_step(
     system: SystemDescription, n_steps: int, step_s: float, record: dict[str, list[str]], integer_ns_clock: bool = False
 ) -> dict:
-    """Jacobi as fmpy's ``simulate_ssp`` and libcosim do it, over our :class:`FmuUnit`.
+    """Jacobi as fmpy's ``simulate_ssp`` and libcosim do it: the master's ``jacobi-plain``
+    scheme, recorded output by output.
 
     Per step: every unit steps with the inputs it has; then every connected output is read
     (outputs with direct feedthrough still see the *old* inputs) and only then written to
@@ -304,28 +306,21 @@ def run_outputs_after_step(
     def time_at(k: int) -> float:
         return (k * step_ns) / 1e9 if integer_ns_clock else k * step_s
 
-    cosim = CoSimulation(system, scheme="jacobi")
+    cosim = CoSimulation(system, scheme="jacobi-plain")
     try:
         cosim.start(0.0)
-        cosim.exchange()  # t = 0: everything at equilibrium, a consistent start like theirs
+        cosim.communication_point(first=True)  # t = 0: everything at equilibrium, as theirs
         refs = {u: cosim.units[u].refs(names) for u, names in record.items()}
         out = {f"{u}.{n}": np.empty(n_steps) for u, names in record.items() for n in names}
         for k in range(n_steps):
-            for name in system.step_order:
-                if not cosim.units[name].do_step(time_at(k), step_ns / 1e9 if integer_ns_clock else step_s):
-                    raise CosimError(f"{name} discarded the step at t = {time_at(k):.6f} s")
-            for u, r in refs.items():
+            h = step_ns / 1e9 if integer_ns_clock else step_s
+            failed = cosim.macro_step(h, time_at(k))
+            if failed:
+                raise CosimError(f"{failed} discarded the step at t = {time_at(k):.6f} s")
+            for u, r in refs.items():  # what the units output right after their step
                 for name, value in zip(record[u], cosim.units[u].get(r)):
                     out[f"{u}.{name}"][k] = value
-            moved = []
-            for tr in cosim.plan:
-                src = cosim.units[tr.src]
-                rates = src.get(tr.rate_src_refs) if tr.rate_src_refs else None
-                moved.append((tr, src.get(tr.src_refs), rates))
-            for tr, values, rates in moved:
-                cosim.units[tr.dst].set(tr.dst_refs, values)
-                if rates is not None:
-                    cosim.units[tr.dst].set(tr.rate_dst_refs, rates)
+            cosim.exchange_after_step()
     finally:
         cosim.free()
     out["time"] = step_s * np.arange(1, n_steps + 1)

@@ -112,6 +112,7 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, dict[str, np.nda
         "libcosim": run_libcosim_in_subprocess(n, tmp / "libcosim.npz"),
         "after_step": run_outputs_after_step(system_for_scenario(sc), n, STEP_S, RECORD),
         "jacobi": as_record(run_cosim(sc, progress=False, scheme="jacobi"), n),
+        "jacobi_plain": as_record(run_cosim(sc, progress=False, scheme="jacobi-plain"), n),
         "monolithic": as_record(run_monolithic(sc, progress=False), n),
     }
 
@@ -124,6 +125,18 @@ def test_libcosim_matches_its_exchange_rule_on_our_fmu_layer(runs) -> None:
     for key in ("airgap", "carbody_acc", "current", "deflection_mid"):
         assert diff[key] < 0.01, (key, diff)
     assert np.abs(stack(runs["libcosim"], "vehicle", _n("airgap", 16))).max() < 0.008  # levitates: |gap| < z0
+
+
+def test_libcosim_matches_our_master_in_the_same_scheme(runs) -> None:
+    """Issue 6: libcosim against our master (run_cosim) in the same Jacobi scheme, 2 s of
+    Fig. 7 at 1 ms: within 1 % of peak."""
+    diff = differences(runs["libcosim"], runs["jacobi_plain"])
+    print("libcosim vs our master, scheme jacobi-plain:", json.dumps(diff))
+    for key in ("airgap", "carbody_acc", "current", "deflection_mid"):
+        assert diff[key] < 0.01, (key, diff)
+    # and the master's scheme is what the output-by-output recording saw
+    same = differences(runs["after_step"], runs["jacobi_plain"])
+    assert max(same.values()) < 1e-12, same
 
 
 def test_consistent_point_jacobi_beats_libcosims_jacobi(runs) -> None:
