@@ -281,16 +281,21 @@ class Scenario:
         return out
 
 
+def read_toml(path: str | Path, what: str = "scenario") -> dict[str, Any]:
+    """The tables of a TOML file; a missing or malformed file is a ScenarioError naming it."""
+    path = Path(path)
+    if not path.is_file():
+        raise ScenarioError(f"{what} file {str(path)!r} does not exist")
+    try:
+        return tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{what} file {str(path)!r} is not valid TOML: {exc}") from None
+
+
 def load_scenario(path: str | Path) -> Scenario:
     """Read and validate a scenario TOML file."""
     path = Path(path)
-    if not path.is_file():
-        raise ScenarioError(f"scenario file {str(path)!r} does not exist")
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"scenario file {str(path)!r} is not valid TOML: {exc}") from None
-    return Scenario.from_dict(data, name=path.stem, base_dir=path.resolve().parent)
+    return Scenario.from_dict(read_toml(path, "scenario"), name=path.stem, base_dir=path.resolve().parent)
 
 
 def default_scenario() -> Scenario:

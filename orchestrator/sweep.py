@@ -46,7 +46,6 @@ import os
 import re
 import tempfile
 import time
-import tomllib
 import traceback
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Executor, Future, ProcessPoolExecutor, as_completed
@@ -56,7 +55,7 @@ from typing import Any
 
 import numpy as np
 
-from orchestrator.scenario import SCHEMA, Scenario, ScenarioError, load_scenario
+from orchestrator.scenario import SCHEMA, Scenario, ScenarioError, load_scenario, read_toml
 
 SWEEP_KEYS = {"description", "base", "engine", "keep_timeseries", "scenario", "grid", "zip", "bisect"}
 RUNS_DIR = "runs"
@@ -202,13 +201,7 @@ def sweep_from_dict(data: dict[str, Any], name: str, base_dir: Path) -> Sweep:
 def load_sweep(path: str | Path) -> Sweep:
     """Read and validate a sweep TOML file (every run is validated by :func:`expand_runs`)."""
     path = Path(path)
-    if not path.is_file():
-        raise ScenarioError(f"sweep file {str(path)!r} does not exist")
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"sweep file {str(path)!r} is not valid TOML: {exc}") from None
-    sweep = sweep_from_dict(data, name=path.stem, base_dir=path.resolve().parent)
+    sweep = sweep_from_dict(read_toml(path, "sweep"), name=path.stem, base_dir=path.resolve().parent)
     return dataclasses.replace(sweep, path=path.resolve())
 
 
