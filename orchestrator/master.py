@@ -686,6 +686,8 @@ def run_cosim(
     system = system or system_for_scenario(scenario)
     n = max(1, int(round(scenario.duration_s / h)))
     t_wall = _time.perf_counter()
+    x_start, speed = scenario.start_x_m, scenario.speed_m_s  # derived once, not per step
+    z0 = scenario.vehicle_params().nominal_gap_m
     cosim = CoSimulation(system, scheme=scheme, iterations=iterations)
     recorder = Recorder(n + 1)
     divergence: Divergence | None = None
@@ -703,8 +705,7 @@ def run_cosim(
                 t = step * h
                 sample = cosim.communication_point(first=step == 0)
                 recorder.add(t, sample)
-                x_car = scenario.start_x_m + scenario.speed_m_s * t
-                divergence = find_divergence(t, sample, np.zeros(1), scenario, x_car)
+                divergence = find_divergence(t, sample, np.zeros(1), scenario, x_start + speed * t, z0)
                 if divergence is not None or step == n:
                     break
                 failed = cosim.macro_step(h, t)
@@ -712,9 +713,9 @@ def run_cosim(
                     t1 = t + h
                     last = cosim.communication_point(first=False)
                     recorder.add(t1, last)
-                    x_car = scenario.start_x_m + scenario.speed_m_s * t1
-                    divergence = find_divergence(t1, last, np.zeros(1), scenario, x_car) or Divergence(
-                        t1, x_car, t1 * scenario.speed_m_s, f"{failed} discarded the step"
+                    x_car = x_start + speed * t1
+                    divergence = find_divergence(t1, last, np.zeros(1), scenario, x_car, z0) or Divergence(
+                        t1, x_car, t1 * speed, f"{failed} discarded the step"
                     )
                     break
                 if step % 100 == 99:
