@@ -1,11 +1,22 @@
 """Build the vehicle, guideway and controller FMUs (FMI 2.0 co-simulation, pythonfmu).
 
-Each FMU ships its wrapper script, its model module (and, for the guideway, the profile
-CSV) in ``resources/``, so it runs on any machine with Python, numpy and scipy, without
-this project installed. After pythonfmu has written the FMU, :func:`finish_model_description`
-adds what pythonfmu leaves out: units, a default experiment, and the true ModelStructure
-(output dependencies and InitialUnknowns), so that a master knows which outputs have
-direct feedthrough.
+Each FMU ships its wrapper script, its model module, the shared support module (and, for
+the guideway, the profile CSV) in ``resources/``, so it runs on any machine with Python,
+numpy and scipy, without this project installed. After pythonfmu has written the FMU,
+:func:`finish_model_description` adds what pythonfmu leaves out: units, a default
+experiment, and the true ModelStructure (output dependencies and InitialUnknowns), so that
+a master knows which outputs have direct feedthrough.
+
+One support module, one name per FMU (pythonfmu issue 228: two FMUs whose modules share a
+name cannot be loaded in one process). What the four wrappers share lives once, in
+``fmus/maglev_fmu_support.py``, which the wrappers (and the controller model modules) import
+as ``import fmus.maglev_fmu_support as support`` or ``from fmus.maglev_fmu_support import ...``.
+The build ships it as ``resources/<fmu>_fmu_support.py`` (:attr:`FmuSpec.support_module`,
+e.g. ``maglev_vehicle_fmu_support``) and rewrites exactly those import lines in the staged
+copies of the script and the model (:func:`stage_source`); any other import of ``fmus`` in
+them is an error. Inside an FMU the support module therefore always comes from that FMU's
+own ``resources/`` under a name no other FMU uses, so FMUs built from different versions
+of it never share a module; in the source tree the same lines import the package module.
 
 Use ``maglev build [--out DIR]`` or ``python -m fmus.build [--out DIR]``, or from Python
 :func:`ensure_fmus`, which builds (in a subprocess) only when an FMU is missing or older
@@ -17,6 +28,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -30,6 +42,10 @@ from xml.etree import ElementTree as ET
 HERE = Path(__file__).resolve().parent
 PROJECT_ROOT = HERE.parent
 BUILD_TIMEOUT_S = 600.0
+SUPPORT = HERE / "maglev_fmu_support.py"  # shipped in every FMU as FmuSpec.support_module
+# the import lines of SUPPORT that stage_source rewrites (indented ones too)
+_SUPPORT_IMPORT = re.compile(r"^(\s*import |\s*from )fmus\.maglev_fmu_support(?= as | import )", re.M)
+_FMUS_IMPORT = re.compile(r"^\s*(?:import|from)\s+fmus\b.*$", re.M)
 
 
 @dataclass(frozen=True)
@@ -42,8 +58,13 @@ class FmuSpec:
     data: tuple[tuple[Path, str], ...] = ()  # (file, folder inside resources)
 
     @property
+    def support_module(self) -> str:
+        """The name of the support module inside this FMU, e.g. ``maglev_vehicle_fmu_support``."""
+        return f"{self.name}_fmu_support"
+
+    @property
     def sources(self) -> list[Path]:
-        return [self.script, self.model, Path(__file__).resolve(), *(f for f, _ in self.data)]
+        return [self.script, self.model, SUPPORT, Path(__file__).resolve(), *(f for f, _ in self.data)]
 
 
 SPECS: dict[str, FmuSpec] = {
@@ -199,13 +220,37 @@ def _rewrite_model_description(fmu: Path, transform: Any) -> None:
 
 
 # --- building ---------------------------------------------------------------------------------
+def stage_source(text: str, support_module: str) -> str:
+    """The staged copy of a wrapper script or model module: its ``import
+    fmus.maglev_fmu_support as NAME`` / ``from fmus.maglev_fmu_support import ...`` lines
+    import ``support_module`` (the FMU's own copy) instead. Raises ValueError if another
+    import of the ``fmus`` package is left, since an FMU cannot import the project."""
+    staged = _SUPPORT_IMPORT.sub(lambda m: m.group(1) + support_module, text)
+    left = [line.strip() for line in _FMUS_IMPORT.findall(staged)]
+    if left:
+        raise ValueError(f"a staged FMU module cannot import the project: {left}")
+    return staged
+
+
+def _stage(spec: FmuSpec, staging: Path) -> None:
+    """Write the script, the model (both through :func:`stage_source`) and the support module
+    under the FMU's own name into ``staging``."""
+    for src in (spec.script, spec.model):
+        dst = staging / src.name
+        dst.write_text(stage_source(src.read_text(encoding="utf-8"), spec.support_module), encoding="utf-8")
+        shutil.copystat(src, dst)
+    shutil.copy2(SUPPORT, staging / f"{spec.support_module}.py")
+
+
 def _interface_of(spec: FmuSpec, staging: Path) -> tuple[dict[str, str], dict[str, list[str]]]:
     """Units and output dependencies declared by the wrapper class (imported from staging)."""
     module = importlib.import_module(spec.script.stem)
     from pythonfmu import Fmi2Slave
 
     cls = next(
-        obj for obj in vars(module).values() if isinstance(obj, type) and issubclass(obj, Fmi2Slave) and obj is not Fmi2Slave
+        obj
+        for obj in vars(module).values()
+        if isinstance(obj, type) and issubclass(obj, Fmi2Slave) and obj.__module__ == module.__name__
     )
     instance = cls(instance_name="build", resources=str(staging))
     return instance.units, instance.output_dependencies()
@@ -223,11 +268,11 @@ def build_fmu(key: str, out_dir: Path) -> Path:
     try:
         _build_into(spec, target)
     finally:
-        # pythonfmu imports the script (and so the model) as top-level modules from the
-        # staging folder: forget them, so that FMUs loaded later in this process import
-        # their own copies from their resources (pythonfmu issue 228).
+        # pythonfmu imports the script (and so the model and the support module) as top-level
+        # modules from the staging folder: forget them, so that FMUs loaded later in this
+        # process import their own copies from their resources (pythonfmu issue 228).
         sys.path[:] = saved_path
-        for name in {spec.script.stem, spec.model.stem} - loaded:
+        for name in {spec.script.stem, spec.model.stem, spec.support_module} - loaded:
             sys.modules.pop(name, None)
     return target
 
@@ -238,9 +283,8 @@ def _build_into(spec: FmuSpec, target: Path) -> None:
     with tempfile.TemporaryDirectory(prefix=f"{spec.name}_") as tmp:
         staging = Path(tmp) / "src"
         staging.mkdir()
-        shutil.copy2(spec.script, staging)
-        shutil.copy2(spec.model, staging)
-        project_files = [staging / spec.model.name]
+        _stage(spec, staging)
+        project_files = [staging / spec.model.name, staging / f"{spec.support_module}.py"]
         for file, folder in spec.data:
             (staging / folder).mkdir(exist_ok=True)
             shutil.copy2(file, staging / folder)

@@ -3,6 +3,7 @@ parameters, and loading together in one process (fmpy FMU2Slave, pythonfmu binar
 
 from __future__ import annotations
 
+import ast
 import ctypes
 import os
 import re
@@ -407,14 +408,14 @@ def test_contact_with_the_rail_stops_the_step(fmus: dict[str, Path], unzipped: d
 # --- all three together --------------------------------------------------------------------
 def test_three_fmus_in_one_process_coupled(fmus: dict[str, Path], unzipped: dict[str, str]) -> None:
     """Closed loop at rest on the rigid approach: everything stays in equilibrium, and each
-    FMU imported its model module from its own resources folder."""
+    FMU imported its model module and its support module from its own resources folder."""
     v = make(fmus, unzipped, "vehicle", name="v")
     g = make(fmus, unzipped, "guideway", {"profile": "none"}, name="g")
     c = make(fmus, unzipped, "controller", name="c")
     try:
         for key in ("vehicle", "guideway", "controller"):
-            module = sys.modules[f"maglev_{key}_model"]
-            assert Path(module.__file__).resolve().is_relative_to(Path(unzipped[key]).resolve())
+            for module in (sys.modules[f"maglev_{key}_model"], sys.modules[f"maglev_{key}_fmu_support"]):
+                assert Path(module.__file__).resolve().is_relative_to(Path(unzipped[key]).resolve())
         f0 = veh.VehicleParams().static_magnet_force_n
         for _ in range(20):
             for name in ("w_magnet", "wdot_magnet"):
@@ -454,17 +455,13 @@ def test_interface_doc_names_every_variable(fmus: dict[str, Path]) -> None:
             assert f"`{base}" in doc, f"{path.name}: {v.name} is not documented in docs/interface.md"
 
 
-BARE_SCRIPT = textwrap.dedent(
+# runs each FMU given on the command line for 10 steps; prints "N FMUs ran"
+RUN_FMUS_SCRIPT = textwrap.dedent(
     """
     import sys
     import numpy as np
     from fmpy import extract, read_model_description
     from fmpy.fmi2 import FMU2Slave
-    try:
-        import fmus  # noqa: F401
-        sys.exit("the project is importable: not a bare environment")
-    except ImportError:
-        pass
     out = {}
     for path in sys.argv[1:]:
         md = read_model_description(path)
@@ -484,6 +481,19 @@ BARE_SCRIPT = textwrap.dedent(
     assert all(np.all(np.isfinite(v)) for v in out.values())
     print(len(out), "FMUs ran")
     """
+)
+BARE_SCRIPT = (
+    textwrap.dedent(
+        """
+        import sys
+        try:
+            import fmus  # noqa: F401
+            sys.exit("the project is importable: not a bare environment")
+        except ImportError:
+            pass
+        """
+    )
+    + RUN_FMUS_SCRIPT
 )
 
 
@@ -530,7 +540,58 @@ def test_build_in_process_leaves_no_modules_behind(tmp_path: Path) -> None:
     before = set(sys.modules)
     path = build.build_fmu("controller", tmp_path)
     assert validate_fmu(str(path)) == []
-    assert not {"maglev_controller_fmu", "maglev_controller_model"} & (set(sys.modules) - before)
+    assert not {"maglev_controller_fmu", "maglev_controller_model", "maglev_controller_fmu_support"} & (set(sys.modules) - before)
+
+
+def test_staging_renames_the_support_import_and_rejects_other_project_imports() -> None:
+    text = "import fmus.maglev_fmu_support as support\n    from fmus.maglev_fmu_support import voltage\n"
+    staged = build.stage_source(text, "maglev_x_fmu_support")
+    assert staged == "import maglev_x_fmu_support as support\n    from maglev_x_fmu_support import voltage\n"
+    for bad in ("import fmus.maglev_fmu_support\n", "from fmus import maglev_fmu_support\n", "import fmus.build as b\n"):
+        with pytest.raises(ValueError, match="cannot import the project"):
+            build.stage_source(bad, "maglev_x_fmu_support")
+
+
+def test_each_fmu_ships_the_support_module_under_its_own_name(fmus: dict[str, Path]) -> None:
+    support = (ROOT / "fmus" / "maglev_fmu_support.py").read_bytes()
+    for key, path in fmus.items():
+        name = build.SPECS[key].support_module
+        with ZipFile(path) as z:
+            assert z.read(f"resources/{name}.py") == support
+            ours = [n for n in z.namelist() if n.startswith("resources/") and n.endswith(".py") and "/pythonfmu/" not in n]
+            assert len(ours) == 3, ours  # wrapper, model, support
+            for item in ours:  # none imports the project (an FMU must run without it)
+                tree = ast.parse(z.read(item))
+                imported = [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
+                imported += [n.module or "" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)]
+                assert not [m for m in imported if m.split(".")[0] == "fmus"], item
+            assert f"import {name} as support" in z.read(f"resources/{build.SPECS[key].script.name}").decode()
+    assert len({build.SPECS[key].support_module for key in build.SPECS}) == len(build.SPECS)
+
+
+TWO_VERSIONS_SCRIPT = RUN_FMUS_SCRIPT + textwrap.dedent(
+    """
+    for key in ("vehicle", "controller"):
+        print(key, getattr(sys.modules["maglev_%s_fmu_support" % key], "VERSION_MARK", "repo"))
+    """
+)
+
+
+def test_fmus_built_from_different_support_versions_load_in_one_process(fmus: dict[str, Path], tmp_path: Path) -> None:
+    """A controller FMU built from a changed support module runs next to the vehicle FMU,
+    and each imports its own copy (the point of the per-FMU names, pythonfmu issue 228)."""
+    patched = tmp_path / "maglev_fmu_support.py"
+    patched.write_text((ROOT / "fmus" / "maglev_fmu_support.py").read_text() + '\nVERSION_MARK = "patched"\n')
+    code = "import pathlib, sys; from fmus import build; build.SUPPORT = pathlib.Path(sys.argv[1]); "
+    code += "build.build_fmu('controller', pathlib.Path(sys.argv[2]))"
+    subprocess.run([sys.executable, "-c", code, str(patched), str(tmp_path)], check=True, cwd=ROOT, timeout=300)
+    script = tmp_path / "two_versions.py"
+    script.write_text(TWO_VERSIONS_SCRIPT)
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    cmd = [sys.executable, str(script), str(fmus["vehicle"]), str(tmp_path / "maglev_controller.fmu")]
+    proc = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split() == ["2", "FMUs", "ran", "vehicle", "repo", "controller", "patched"]
 
 
 @pytest.mark.parametrize("em", ["linear", "nonlinear"])

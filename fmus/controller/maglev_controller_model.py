@@ -18,6 +18,18 @@ from typing import NamedTuple
 
 import numpy as np
 
+# Channel algebra shared with the PID controller (re-exported; fmus/build.py renames the module).
+from fmus.maglev_fmu_support import (  # noqa: F401
+    Discretised,
+    StateSpace,
+    advance,
+    channel_parameter_problems,
+    derivatives,
+    discretise,
+    measurements,
+    voltage,
+)
+
 N_CHANNELS = 8
 N_ESTIMATOR = 5
 STATE_SIZE = N_CHANNELS * N_ESTIMATOR  # 40
@@ -48,22 +60,9 @@ class ControllerParams:
 
 
 def check_params(p: ControllerParams) -> list[str]:
-    problems = []
-    for name, value in asdict(p).items():
-        if not np.isfinite(value):
-            problems.append(f"{name} = {value!r} must be finite")
-        elif name.startswith("T") and value <= 0:
-            problems.append(f"{name} = {value!r} is a time constant and must be > 0 s")
-    return problems
-
-
-class StateSpace(NamedTuple):
-    """One controller channel: x' = A x + B y, dv = C x + D y, y = (a, g)."""
-
-    A: np.ndarray  # (5, 5)
-    B: np.ndarray  # (5, 2)
-    C: np.ndarray  # (5,)
-    D: np.ndarray  # (2,)
+    """A readable message for every impossible value: all finite, the time constants T > 0."""
+    values = asdict(p)
+    return channel_parameter_problems(values, tuple(name for name in values if name.startswith("T")))
 
 
 def utm01_matrices(p: ControllerParams) -> StateSpace:
@@ -86,21 +85,6 @@ def utm01_matrices(p: ControllerParams) -> StateSpace:
     return StateSpace(A, B, C, D)
 
 
-def measurements(acc: np.ndarray, gap: np.ndarray) -> np.ndarray:
-    """Stack the measured (acceleration, gap) of the 8 channels into y of shape (8, 2)."""
-    return np.stack((acc, gap), axis=-1)
-
-
-def voltage(x: np.ndarray, y: np.ndarray, ss: StateSpace) -> np.ndarray:
-    """Voltage deviation of each channel [V]; ``x`` (8, 5), ``y`` (8, 2)."""
-    return x @ ss.C + y @ ss.D
-
-
-def derivatives(x: np.ndarray, y: np.ndarray, ss: StateSpace) -> np.ndarray:
-    """Estimator state rates (8, 5) for states ``x`` (8, 5) and measurements ``y`` (8, 2)."""
-    return x @ ss.A.T + y @ ss.B.T
-
-
 class Fused(NamedTuple):
     """:func:`derivatives` and :func:`voltage` as one product: ``[x' | dv] = x @ XC + y @ YD``."""
 
@@ -116,36 +100,3 @@ def rates_and_voltage(x: np.ndarray, acc: np.ndarray, gap: np.ndarray, fused: Fu
     """``(8, 6)``: estimator rates in columns 0-4 (:func:`derivatives`), voltage in column 5
     (:func:`voltage`), for states ``x`` (8, 5) and measured ``acc``, ``gap`` (8,)."""
     return x @ fused.XC + (acc[:, None] * fused.YD[0] + gap[:, None] * fused.YD[1])
-
-
-class Discretised(NamedTuple):
-    """Exact discretisation over a step h with inputs linear in time (first-order hold).
-
-    x(h) = Phi x(0) + Gamma0 y(0) + Gamma1 ydot, exact for y(t) = y(0) + ydot t.
-    """
-
-    Phi: np.ndarray
-    Gamma0: np.ndarray
-    Gamma1: np.ndarray
-
-
-def discretise(ss: StateSpace, h: float) -> Discretised:
-    """Exact step matrices from one matrix exponential of the augmented system."""
-    from scipy.linalg import expm
-
-    n, m = ss.B.shape
-    big = np.zeros((n + 2 * m, n + 2 * m))
-    big[:n, :n] = ss.A * h
-    big[:n, n : n + m] = ss.B * h
-    big[n : n + m, n + m :] = np.eye(m) * h
-    e = expm(big)
-    # Augmented state (x, y, ydot) with y' = ydot, ydot' = 0: exp(M h) maps it over h.
-    Phi = e[:n, :n]
-    Gamma0 = e[:n, n : n + m]
-    Gamma1 = e[:n, n + m :]
-    return Discretised(Phi, Gamma0, Gamma1)
-
-
-def advance(x: np.ndarray, y: np.ndarray, ydot: np.ndarray, disc: Discretised) -> np.ndarray:
-    """New estimator states (8, 5) after one step of the discretisation ``disc``."""
-    return x @ disc.Phi.T + y @ disc.Gamma0.T + ydot @ disc.Gamma1.T

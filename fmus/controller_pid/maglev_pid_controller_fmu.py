@@ -1,34 +1,28 @@
 """FMI 2.0 co-simulation wrapper of the PID (gap, gap rate, acceleration) controller, 8 channels.
 
-A thin pythonfmu shell over ``maglev_pid_controller_model``: gains, matrices and the exact
-discretisation live there. Same interface as the UTM-01 FMU (docs/interface.md): inputs
-``acc[1..8]``, ``gap[1..8]`` and the optional first-order-hold rates ``acc_rate``,
-``gap_rate``; outputs ``voltage[1..8]``, which depend directly on ``acc[c]`` and ``gap[c]``
-(D = [ka, kp + kd/Tf]). Each doStep advances the 8 channels exactly for measurements
-linear in time, with the step matrices cached per step size.
+A thin pythonfmu shell over ``maglev_pid_controller_model``: gains and matrices live there,
+the stepping (exact for measurements linear in time, step matrices cached per step size)
+in ``support.ChannelController``, shared with the UTM-01 FMU. Same interface as the UTM-01
+FMU (docs/interface.md): inputs ``acc[1..8]``, ``gap[1..8]`` and the optional first-order-hold
+rates ``acc_rate``, ``gap_rate``; outputs ``voltage[1..8]``, which depend directly on
+``acc[c]`` and ``gap[c]`` (D = [ka, kp + kd/Tf]).
 
 The model module is imported from this file's own folder (``resources/`` inside the FMU),
-under a module name that no other maglev FMU uses (pythonfmu issue 228).
+under a module name that no other maglev FMU uses (pythonfmu issue 228); so is the support
+module, which fmus/build.py ships as ``maglev_pid_controller_fmu_support`` (the import below
+is rewritten in the staged copy).
 """
 
 from __future__ import annotations
 
-import json
 import sys
-from collections import OrderedDict
-from dataclasses import asdict, fields
 from pathlib import Path
-from typing import Any
-
-import numpy as np
-from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability, Real
-from pythonfmu.enums import Fmi2Status
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import maglev_pid_controller_model as model  # noqa: E402 - must follow the sys.path entry above
 
-N_CH = model.N_CHANNELS
-CACHE_SIZE = 8  # step sizes whose exact step matrices are kept (a master rarely uses more)
+import fmus.maglev_fmu_support as support  # noqa: E402 - in the FMU: maglev_pid_controller_fmu_support (fmus/build.py)
+
 PARAM_TEXT = {
     "kp": "gain on the gap deviation",
     "kd": "gain on the filtered gap rate",
@@ -36,158 +30,18 @@ PARAM_TEXT = {
     "ki": "gain on the integral of the gap deviation",
     "Tf": "time constant of the gap differentiator's first-order filter",
 }
-INPUTS = (
-    ("acc", "m/s2", "absolute sensor acceleration, down +"),
-    ("gap", "m", "sensor air gap deviation"),
-    ("acc_rate", "m/s3", "time rate of acc, for a first-order hold inside the step (0: hold acc)"),
-    ("gap_rate", "m/s", "time rate of gap, for a first-order hold inside the step (0: hold gap)"),
-)
 
 
-class MaglevPidController(Fmi2Slave):
+class MaglevPidController(support.ChannelController):
     """Eight PID channels: measured (acc, gap) of each circuit in, voltage deviation out."""
 
-    author = "maglev-cosim"
     description = "PID levitation controller (gap, gap rate, acceleration, gap integral), one channel per circuit"
+    PARAMS = model.PidParams
+    N_STATES = model.N_STATES
+    FEEDTHROUGH = ("acc", "gap")  # D = [ka, kp + kd/Tf]
 
-    def __init__(self, **kwargs: Any) -> None:
-        super().__init__(**kwargs)
-        self.units: dict[str, str] = {}  # variable name -> unit, added to the XML by fmus/build.py
-        self._par: dict[str, float] = asdict(model.PidParams())
-        self._ss: model.StateSpace | None = None
-        self._steps: OrderedDict[float, model.Discretised] = OrderedDict()
-        self._u = {name: np.zeros(N_CH) for name, _, _ in INPUTS}
-        self._x = np.zeros((N_CH, model.N_STATES))
-        self._t = 0.0
-        self._register()
+    def matrices(self, p: model.PidParams) -> model.StateSpace:
+        return model.pid_matrices(p)
 
-    # --- variable registration --------------------------------------------------------
-    def _add(self, var: Real, unit: str) -> None:
-        self.register_variable(var, nested=False)
-        if unit:
-            self.units[var.name] = unit
-
-    def _register(self) -> None:
-        for f in fields(model.PidParams):
-            unit, text = model.UNITS[f.name], PARAM_TEXT[f.name]
-
-            def set_par(value: float, key: str = f.name) -> None:
-                self._par[key] = value
-                self._ss = None
-                self._steps.clear()  # step matrices depend on the parameters
-
-            var = Real(
-                f.name,
-                causality=Fmi2Causality.parameter,
-                variability=Fmi2Variability.fixed,
-                description=text,
-                getter=lambda key=f.name: self._par[key],
-                setter=set_par,
-            )
-            self._add(var, unit)
-        for name, unit, text in INPUTS:
-            for i in range(N_CH):
-
-                def set_in(value: float, name: str = name, i: int = i) -> None:
-                    self._u[name][i] = value
-
-                var = Real(
-                    f"{name}[{i + 1}]",
-                    causality=Fmi2Causality.input,
-                    description=f"{text}, channel {i + 1}",
-                    getter=lambda name=name, i=i: float(self._u[name][i]),
-                    setter=set_in,
-                )
-                self._add(var, unit)
-        for i in range(N_CH):
-            var = Real(
-                f"voltage[{i + 1}]",
-                causality=Fmi2Causality.output,
-                description=f"voltage deviation commanded to circuit {i + 1}",
-                getter=lambda i=i: float(self._voltage()[i]),
-            )
-            self._add(var, "V")
-
-    # --- model evaluation ---------------------------------------------------------------
-    def state_space(self) -> model.StateSpace:
-        """The channel's matrices from the FMU parameters (raises ValueError if impossible)."""
-        if self._ss is None:
-            self._ss = model.pid_matrices(model.PidParams(**{k: float(v) for k, v in self._par.items()}))
-        return self._ss
-
-    def _step_matrices(self, h: float) -> model.Discretised:
-        """Exact step matrices for step ``h`` [s], computed once per step size."""
-        if h in self._steps:
-            self._steps.move_to_end(h)
-        else:
-            self._steps[h] = model.discretise(self.state_space(), h)
-            if len(self._steps) > CACHE_SIZE:
-                self._steps.popitem(last=False)
-        return self._steps[h]
-
-    def _voltage(self) -> np.ndarray:
-        # Cheap (8 x 5): recomputed on every read, so it always reflects the current inputs.
-        return model.voltage(self._x, model.measurements(self._u["acc"], self._u["gap"]), self.state_space())
-
-    # --- FMI functions ----------------------------------------------------------------------
-    def setup_experiment(self, start_time: float, stop_time: float | None = None, tolerance: float | None = None) -> None:
-        self._t = float(start_time)
-
-    def exit_initialization_mode(self) -> None:
-        problems = parameter_problems(self._par)
-        if problems:
-            for text in problems:
-                self.log(f"{self.instance_name}: bad parameter: {text}", Fmi2Status.error)
-            # pythonfmu turns any exception into fmi2Fatal; the log lines above say why.
-            raise ValueError("; ".join(problems))
-
-    def do_step(self, current_time: float, step_size: float) -> bool:
-        y = model.measurements(self._u["acc"], self._u["gap"])
-        ydot = model.measurements(self._u["acc_rate"], self._u["gap_rate"])
-        x = model.advance(self._x, y, ydot, self._step_matrices(step_size))
-        if not np.all(np.isfinite(x)):
-            self.log(f"t = {current_time + step_size:.6f} s: controller state became non-finite", Fmi2Status.error)
-            return False
-        self._x, self._t = x, current_time + step_size
-        return True
-
-    # --- FMU state (rollback and serialisation) ---------------------------------------------
-    def _get_fmu_state(self) -> dict[str, Any]:
-        """A JSON-ready snapshot: floats survive json exactly (repr round-trips)."""
-        return {
-            "x": self._x.tolist(),
-            "t": self._t,
-            "par": dict(self._par),
-            "u": {k: v.tolist() for k, v in self._u.items()},
-        }
-
-    def _set_fmu_state(self, state: dict[str, Any]) -> None:
-        if state["par"] != self._par:
-            self._ss = None
-            self._steps.clear()
-        self._par = dict(state["par"])
-        self._x = np.array(state["x"], dtype=float).reshape(N_CH, model.N_STATES)
-        self._t = float(state["t"])
-        self._u = {k: np.array(v, dtype=float) for k, v in state["u"].items()}
-
-    @staticmethod
-    def _fmu_state_to_bytes(state: dict[str, Any]) -> bytes:
-        return json.dumps(state).encode("utf-8")
-
-    @staticmethod
-    def _fmu_state_from_bytes(data: bytes) -> dict[str, Any]:
-        return json.loads(data.decode("utf-8"))
-
-    # --- interface metadata used by fmus/build.py -------------------------------------------
-    def output_dependencies(self) -> dict[str, list[str]]:
-        """voltage[s] = C x + D y with D = [ka, kp + kd/Tf]: it depends directly on acc[s] and gap[s]."""
-        return {f"voltage[{i + 1}]": [f"acc[{i + 1}]", f"gap[{i + 1}]"] for i in range(N_CH)}
-
-
-def parameter_problems(par: dict[str, float]) -> list[str]:
-    """Readable messages for every impossible parameter (empty if all are fine)."""
-    try:
-        model.PidParams(**{k: float(v) for k, v in par.items()})
-    except ValueError as exc:
-        return str(exc).split("; ")
-    return []
+    def parameter_text(self, name: str) -> tuple[str, str]:
+        return model.UNITS[name], PARAM_TEXT[name]

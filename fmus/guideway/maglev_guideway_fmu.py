@@ -7,23 +7,25 @@ the points from the car centre), so none of its outputs depends directly on an i
 a master can exchange all values at once. Variables are documented in docs/interface.md.
 
 The model module is imported from this file's own folder (``resources/`` inside the FMU),
-under a module name that no other maglev FMU uses (pythonfmu issue 228).
+under a module name that no other maglev FMU uses (pythonfmu issue 228); so is the support
+module ``fmus/maglev_fmu_support.py`` (``support.MaglevSlave``), which fmus/build.py ships as
+``maglev_guideway_fmu_support`` (the import below is rewritten in the staged copy).
 """
 
 from __future__ import annotations
 
-import json
 import math
 import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from pythonfmu import Boolean, Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real, String
-from pythonfmu.enums import Fmi2Status
+from pythonfmu import Boolean, Fmi2Causality, Integer, String
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import maglev_guideway_model as model  # noqa: E402 - must follow the sys.path entry above
+
+import fmus.maglev_fmu_support as support  # noqa: E402 - in the FMU: maglev_guideway_fmu_support (fmus/build.py)
 
 N_LOADS = 16  # magnets of the vehicle
 N_POINTS = 8  # gap sensors of the vehicle
@@ -36,33 +38,15 @@ DEFAULT_MAGNET_REL_M = tuple(a + e for a in _BOGIES for e in (-0.9375, -0.3125, 
 DEFAULT_SENSOR_REL_M = tuple(a + s for a in _BOGIES for s in (-0.625, 0.625))
 DEFAULT_X_CAR0_M = -3.0 - max(DEFAULT_MAGNET_REL_M)  # front magnet 3 m before the first span
 NAMED_PROFILES = {**model.ROUGHNESS_SCALES, "NONE": 0.0}
-# real outputs in the order of the flat vector that get_real serves lists of outputs from
-FLAT_SIZES = {
-    "w_magnet": N_LOADS,
-    "wdot_magnet": N_LOADS,
-    "w_sensor": N_POINTS,
-    "wdot_sensor": N_POINTS,
-    "x_magnet": N_LOADS,
-    "x_sensor": N_POINTS,
-    "deflection_mid": 1,
-    "moment_mid": 1,
-}
 
 
-def substeps(step_s: float, max_substep_s: float) -> int:
-    """Number of equal RK4 sub-steps so that none is longer than ``max_substep_s``."""
-    return max(1, math.ceil(step_s / max_substep_s - 1e-9))
-
-
-class MaglevGuideway(Fmi2Slave):
+class MaglevGuideway(support.MaglevSlave):
     """Line of simply supported girders with surface irregularity, loaded by 16 moving magnets."""
 
-    author = "maglev-cosim"
     description = "Simply supported guideway spans (modal superposition) with surface irregularity (MODEL.md)"
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(**kwargs)
-        self.units: dict[str, str] = {}  # variable name -> unit, added to the XML by fmus/build.py
         d = model.GuidewayParams()
         self._par: dict[str, Any] = {
             "span_length": d.span_length_m,
@@ -88,39 +72,17 @@ class MaglevGuideway(Fmi2Slave):
         self._force_rate = np.zeros(N_LOADS)
         self._q = np.zeros((0, 0))
         self._qd = np.zeros((0, 0))
-        self._t0 = 0.0
-        self._t = 0.0
-        self._out: dict[str, np.ndarray] | None = None
-        # batched getReal/setReal (see get_real): value reference -> place in the outputs / inputs
-        self._out_slot: dict[int, tuple[str, int | None]] = {}
-        self._in_slot: dict[int, tuple[str, int]] = {}
-        self._get_plans: dict[tuple[int, ...], np.ndarray | None] = {}
-        self._set_plans: dict[tuple[int, ...], list | None] = {}
         self._register()
 
-    # --- variable registration --------------------------------------------------------
-    def _add(self, var: Any, unit: str) -> None:
-        self.register_variable(var, nested=False)
-        if unit:
-            self.units[var.name] = unit
+    # --- variable registration and the hooks of support.MaglevSlave ---------------------------
+    def parameters_changed(self) -> None:
+        self._setup, self._out = None, None  # derived data must be rebuilt
 
-    def _add_parameter(self, name: str, unit: str, description: str, kind: type = Real) -> None:
-        def set_par(value: Any, key: str = name) -> None:
-            self._par[key] = value
-            self._setup, self._out = None, None  # derived data must be rebuilt
-
-        var = kind(
-            name,
-            causality=Fmi2Causality.parameter,
-            variability=Fmi2Variability.fixed,
-            description=description,
-            getter=lambda key=name: self._par[key],
-            setter=set_par,
-        )
-        self._add(var, unit)
+    def _input_array(self, key: str) -> np.ndarray:
+        return getattr(self, key)
 
     def _register(self) -> None:
-        P = self._add_parameter
+        P = self.add_parameter
         P("span_length", "m", "length L of one simply supported span")
         P("n_spans", "", "number of spans; span 1 starts at x = 0", Integer)
         P("n_modes", "", "number of bending modes per span", Integer)
@@ -141,24 +103,9 @@ class MaglevGuideway(Fmi2Slave):
             P(f"x_sensor_rel[{i + 1}]", "m", f"position of sensor {i + 1} ahead of the car centre")
         P("max_substep", "s", "longest RK4 sub-step inside one doStep")
 
-        for name, arr, text, unit in (
-            ("force", "_force", "magnet force on the rail, down +, total incl. F_m0", "N"),
-            ("force_rate", "_force_rate", "time rate of force, to extrapolate it inside a step (0: hold)", "N/s"),
-        ):
-            for i in range(N_LOADS):
-
-                def set_in(value: float, arr: str = arr, i: int = i) -> None:
-                    getattr(self, arr)[i] = value
-
-                var = Real(
-                    f"{name}[{i + 1}]",
-                    causality=Fmi2Causality.input,
-                    description=f"{text} ({i + 1})",
-                    getter=lambda arr=arr, i=i: float(getattr(self, arr)[i]),
-                    setter=set_in,
-                )
-                self._add(var, unit)
-                self._in_slot[var.value_reference] = (arr, i)
+        self.add_input_array("force", N_LOADS, "N", "magnet force on the rail, down +, total incl. F_m0", key="_force")
+        text = "time rate of force, to extrapolate it inside a step (0: hold)"
+        self.add_input_array("force_rate", N_LOADS, "N/s", text, key="_force_rate")
 
         outputs = [
             ("w_magnet", N_LOADS, "m", "surface displacement (girder deflection + irregularity) under the magnet, down +"),
@@ -169,48 +116,9 @@ class MaglevGuideway(Fmi2Slave):
             ("x_sensor", N_POINTS, "m", "track position where the guideway reports the sensor surface"),
         ]
         for key, n, unit, text in outputs:
-            for i in range(n):
-                self._add_output(f"{key}[{i + 1}]", key, i, unit, f"{text} ({i + 1})")
-        self._add_output("deflection_mid", "deflection_mid", None, "m", "girder deflection at midspan of monitor_span, down +")
-        self._add_output("moment_mid", "moment_mid", None, "N.m", "bending moment at midspan of monitor_span (sagging +)")
-
-    def _add_output(self, name: str, key: str, index: int | None, unit: str, text: str) -> None:
-        def get() -> float:
-            value = self._outputs()[key]
-            return float(value if index is None else value[index])
-
-        var = Real(name, causality=Fmi2Causality.output, description=text, getter=get)
-        self._add(var, unit)
-        self._out_slot[var.value_reference] = (key, index)
-
-    # --- batched getReal / setReal ------------------------------------------------------
-    # pythonfmu calls one Python getter (setter) per variable; a master moves dozens of values
-    # per step. These serve a list of outputs (inputs) with one array operation; the values
-    # are the same floats the getters return. Any other list goes the per-variable way.
-    def get_real(self, vrs: list[int]) -> list[float]:
-        key = tuple(vrs)
-        plan = self._get_plans.get(key, False)
-        if plan is False:
-            offsets = dict(zip(FLAT_SIZES, np.cumsum([0, *FLAT_SIZES.values()])[:-1].tolist()))
-            plan = self._get_plans[key] = _flat_plan(vrs, self._out_slot, offsets)
-        if plan is None:
-            return super().get_real(vrs)
-        out = self._outputs()
-        flat = out.get("_flat")
-        if flat is None:
-            flat = out["_flat"] = np.concatenate([np.atleast_1d(out[k]) for k in FLAT_SIZES]).astype(float)
-        return flat.take(plan).tolist()
-
-    def set_real(self, vrs: list[int], values: list[float]) -> None:
-        key = tuple(vrs)
-        plan = self._set_plans.get(key, False)
-        if plan is False:
-            plan = self._set_plans[key] = _group_plan(vrs, self._in_slot)
-        if plan is None:
-            return super().set_real(vrs, values)
-        vals = np.asarray(values, dtype=float)
-        for array, idx, pos in plan:
-            getattr(self, array)[idx] = vals[pos]
+            self.add_output_array(key, n, unit, text)
+        self.add_output("deflection_mid", "deflection_mid", None, "m", "girder deflection at midspan of monitor_span, down +")
+        self.add_output("moment_mid", "moment_mid", None, "N.m", "bending moment at midspan of monitor_span (sagging +)")
 
     # --- model evaluation ---------------------------------------------------------------
     def setup(self) -> GuidewaySetup:
@@ -235,62 +143,33 @@ class MaglevGuideway(Fmi2Slave):
             self._out = guideway_outputs(self._q, self._qd, s.car_position(self._t - self._t0), s)
         return self._out
 
-    # --- FMI functions ----------------------------------------------------------------------
-    def setup_experiment(self, start_time: float, stop_time: float | None = None, tolerance: float | None = None) -> None:
-        self._t0 = self._t = float(start_time)
-
-    def exit_initialization_mode(self) -> None:
+    def _parameter_problems(self) -> list[str]:
         try:
             self.setup()
         except (ValueError, OSError) as exc:
-            for text in str(exc).split("; "):
-                self.log(f"{self.instance_name}: bad parameter: {text}", Fmi2Status.error)
-            # pythonfmu turns any exception into fmi2Fatal; the log lines above say why.
-            raise ValueError(str(exc)) from None
-        self._out = None
+            return str(exc).split("; ")
+        return []
 
+    # --- FMI functions ----------------------------------------------------------------------
     def do_step(self, current_time: float, step_size: float) -> bool:
         s = self.setup()
-        n = substeps(step_size, s.max_substep_s)
+        n = support.substeps(step_size, s.max_substep_s)
         x0 = s.car_position(current_time - self._t0) + s.magnet_rel_m
         q, qd = model.advance(self._q, self._qd, x0, s.speed_m_s, self._force, self._force_rate, step_size, s.params, n)
         if not (np.all(np.isfinite(q)) and np.all(np.isfinite(qd))):
-            self.log(f"t = {current_time + step_size:.6f} s: girder state became non-finite; step rejected", Fmi2Status.error)
+            self.log_error(f"t = {current_time + step_size:.6f} s: girder state became non-finite; step rejected")
             return False
         self._q, self._qd, self._t, self._out = q, qd, current_time + step_size, None
         return True
 
-    # --- FMU state (rollback and serialisation) ---------------------------------------------
-    def _get_fmu_state(self) -> dict[str, Any]:
-        """A JSON-ready snapshot: floats survive json exactly (repr round-trips)."""
-        return {
-            "q": self._q.tolist(),
-            "qd": self._qd.tolist(),
-            "shape": list(self._q.shape),
-            "t": self._t,
-            "t0": self._t0,
-            "par": dict(self._par),
-            "force": self._force.tolist(),
-            "force_rate": self._force_rate.tolist(),
-        }
+    # --- FMU state (rollback and serialisation: support.MaglevSlave) ----------------------------
+    def _state_arrays(self) -> dict[str, np.ndarray]:
+        return {"q": self._q, "qd": self._qd, "force": self._force, "force_rate": self._force_rate}
 
-    def _set_fmu_state(self, state: dict[str, Any]) -> None:
-        shape = tuple(state["shape"])
-        self._par = dict(state["par"])
-        self._setup, self._out = None, None
-        self._q = np.array(state["q"], dtype=float).reshape(shape)
-        self._qd = np.array(state["qd"], dtype=float).reshape(shape)
-        self._t, self._t0 = float(state["t"]), float(state["t0"])
-        self._force = np.array(state["force"], dtype=float)
-        self._force_rate = np.array(state["force_rate"], dtype=float)
-
-    @staticmethod
-    def _fmu_state_to_bytes(state: dict[str, Any]) -> bytes:
-        return json.dumps(state).encode("utf-8")
-
-    @staticmethod
-    def _fmu_state_from_bytes(data: bytes) -> dict[str, Any]:
-        return json.loads(data.decode("utf-8"))
+    def _restore_arrays(self, arrays: dict[str, np.ndarray]) -> None:
+        self._setup, self._out = None, None  # rebuilt (and the state shape checked) on first use
+        self._q, self._qd = arrays["q"], arrays["qd"]
+        self._force, self._force_rate = arrays["force"], arrays["force_rate"]
 
     # --- interface metadata used by fmus/build.py -------------------------------------------
     def output_dependencies(self) -> dict[str, list[str]]:
@@ -401,23 +280,3 @@ def guideway_outputs(q: np.ndarray, qd: np.ndarray, x_car_m: float, s: GuidewayS
         "deflection_mid": np.float64(model.midspan_deflection(q, s.params)),
         "moment_mid": np.float64(model.midspan_moment(q, s.params)),
     }
-
-
-def _flat_plan(vrs: list[int], slots: dict[int, tuple[str, int | None]], offsets: dict[str, int]) -> np.ndarray | None:
-    """Positions in the flat output vector of the outputs ``vrs`` (None: not all are outputs)."""
-    if not all(vr in slots for vr in vrs):
-        return None
-    return np.array([offsets[k] + (i or 0) for k, i in (slots[vr] for vr in vrs)], dtype=np.intp)
-
-
-def _group_plan(vrs: list[int], slots: dict[int, tuple[str, int]]) -> list | None:
-    """``[(array, indices, positions in vrs)]`` of the inputs ``vrs`` (None: not all are inputs)."""
-    if not all(vr in slots for vr in vrs):
-        return None
-    groups: dict[str, tuple[list[int], list[int]]] = {}
-    for pos, vr in enumerate(vrs):
-        array, i = slots[vr]
-        idx, where = groups.setdefault(array, ([], []))
-        idx.append(i)
-        where.append(pos)
-    return [(a, np.array(i, dtype=np.intp), np.array(w, dtype=np.intp)) for a, (i, w) in groups.items()]

@@ -8,23 +8,26 @@ signs are documented in ``docs/interface.md``.
 Inside the FMU this script sits in ``resources/`` next to a copy of the model module; in
 the repository it sits next to the model module itself. Either way the model is imported
 from this file's own folder, under a module name that no other maglev FMU uses (two FMUs
-whose modules share a name cannot be loaded in one process: pythonfmu issue 228).
+whose modules share a name cannot be loaded in one process: pythonfmu issue 228). The
+shared wrapper machinery (``support.MaglevSlave``) is ``fmus/maglev_fmu_support.py``, shipped
+by fmus/build.py as ``maglev_vehicle_fmu_support`` (the import below is rewritten in the
+staged copy).
 """
 
 from __future__ import annotations
 
-import json
 import math
 import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real, String
-from pythonfmu.enums import Fmi2Status
+from pythonfmu import Fmi2Causality, Fmi2Variability, Integer, String
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import maglev_vehicle_model as model  # noqa: E402 - must follow the sys.path entry above
+
+import fmus.maglev_fmu_support as support  # noqa: E402 - in the FMU: maglev_vehicle_fmu_support (fmus/build.py)
 
 N_MAG = model.N_MAGNETS
 N_CIR = model.N_CIRCUITS
@@ -55,21 +58,16 @@ GEOMETRY_PARAMS: dict[str, tuple[str, str]] = {
     "sensor_offset": ("sensor_offsets_m", "gap/acceleration sensor ahead of its bogie centre, s_s"),
 }
 
-
-def substeps(step_s: float, max_substep_s: float) -> int:
-    """Number of equal RK4 sub-steps so that none is longer than ``max_substep_s``."""
-    return max(1, math.ceil(step_s / max_substep_s - 1e-9))
+INPUT_ARRAYS = ("voltage", "voltage_rate", "w_magnet", "wdot_magnet", "w_sensor", "wdot_sensor")
 
 
-class MaglevVehicle(Fmi2Slave):
+class MaglevVehicle(support.MaglevSlave):
     """EMS maglev vehicle: 16 magnet forces out, guideway surface and voltages in."""
 
-    author = "maglev-cosim"
     description = "10-DOF EMS maglev vehicle with 16 electromagnets in 8 circuits (MODEL.md)"
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(**kwargs)
-        self.units: dict[str, str] = {}  # variable name -> unit, added to the XML by fmus/build.py
         defaults = model.VehicleParams()
         self._par: dict[str, Any] = {name: getattr(defaults, field) for name, (field, _, _) in SCALAR_PARAMS.items()}
         self._par["em_model"] = defaults.em_model
@@ -80,120 +78,39 @@ class MaglevVehicle(Fmi2Slave):
         self._params: model.VehicleParams | None = None
         self._u = model.VehicleInputs()
         self._y = np.zeros(model.STATE_SIZE)
-        self._t0 = 0.0
-        self._t = 0.0
-        self._out: dict[str, np.ndarray] | None = None
-        # batched getReal/setReal (see get_real): value reference -> place in the outputs / inputs
-        self._out_slot: dict[int, tuple[str, int | None]] = {}
-        self._in_slot: dict[int, tuple[str, int]] = {}
-        self._get_plans: dict[tuple[int, ...], np.ndarray | None] = {}
-        self._set_plans: dict[tuple[int, ...], list | None] = {}
         self._register_parameters()
         self._register_inputs()
         self._register_outputs()
 
-    # --- variable registration --------------------------------------------------------
-    def _add(self, var: Real | Integer | String, unit: str) -> None:
-        self.register_variable(var, nested=False)
-        if unit:
-            self.units[var.name] = unit
+    # --- variable registration and the hooks of support.MaglevSlave ---------------------------
+    def parameters_changed(self) -> None:
+        self._params = None  # derived matrices must be rebuilt
+        self._out = None
 
-    def _add_parameter(self, name: str, unit: str, description: str, kind: type = Real) -> None:
-        def set_par(value: Any, key: str = name) -> None:
-            self._par[key] = value
-            self._params = None  # derived matrices must be rebuilt
-            self._out = None
+    def inputs_changed(self) -> None:
+        self._out = None  # outputs have direct feedthrough from the inputs
 
-        var = kind(
-            name,
-            causality=Fmi2Causality.parameter,
-            variability=Fmi2Variability.fixed,
-            description=description,
-            getter=lambda key=name: self._par[key],
-            setter=set_par,
-        )
-        self._add(var, unit)
+    def _input_array(self, key: str) -> np.ndarray:
+        return getattr(self._u, key)
 
     def _register_parameters(self) -> None:
         for name, (_, unit, text) in SCALAR_PARAMS.items():
-            self._add_parameter(name, unit, text)
-        self._add_parameter("em_model", "", "magnet law: 'nonlinear' (Eq. 10, 11) or 'linear' (Eq. 2, 8)", String)
+            self.add_parameter(name, unit, text)
+        self.add_parameter("em_model", "", "magnet law: 'nonlinear' (Eq. 10, 11) or 'linear' (Eq. 2, 8)", String)
         for name, (field, text) in GEOMETRY_PARAMS.items():
             for i in range(len(getattr(model.VehicleParams(), field))):
-                self._add_parameter(f"{name}[{i + 1}]", "m", f"{text}, number {i + 1} from the rear")
-        self._add_parameter("speed", "m/s", "constant forward speed V (used for x_magnet, x_sensor)")
-        self._add_parameter("x_car0", "m", "track position of the car centre at the start time")
-        self._add_parameter("max_substep", "s", "longest RK4 sub-step inside one doStep")
-
-    def _add_input_array(self, name: str, array: str, n: int, unit: str, text: str) -> None:
-        for i in range(n):
-
-            def set_in(value: float, i: int = i) -> None:
-                getattr(self._u, array)[i] = value
-                self._out = None  # outputs have direct feedthrough from these inputs
-
-            var = Real(
-                f"{name}[{i + 1}]",
-                causality=Fmi2Causality.input,
-                description=f"{text} ({i + 1})",
-                getter=lambda i=i: float(getattr(self._u, array)[i]),
-                setter=set_in,
-            )
-            self._add(var, unit)
-            self._in_slot[var.value_reference] = (array, i)
+                self.add_parameter(f"{name}[{i + 1}]", "m", f"{text}, number {i + 1} from the rear")
+        self.add_parameter("speed", "m/s", "constant forward speed V (used for x_magnet, x_sensor)")
+        self.add_parameter("x_car0", "m", "track position of the car centre at the start time")
+        self.add_parameter("max_substep", "s", "longest RK4 sub-step inside one doStep")
 
     def _register_inputs(self) -> None:
-        self._add_input_array("voltage", "voltage", N_CIR, "V", "voltage deviation applied to circuit")
-        self._add_input_array("voltage_rate", "voltage_rate", N_CIR, "V/s", "rate of voltage through the step, 0 = hold")
-        self._add_input_array("w_magnet", "w_magnet", N_MAG, "m", "guideway surface displacement under magnet, down +")
-        self._add_input_array("wdot_magnet", "wdot_magnet", N_MAG, "m/s", "rate of w_magnet seen by the moving magnet")
-        self._add_input_array("w_sensor", "w_sensor", N_CIR, "m", "guideway surface displacement under sensor, down +")
-        self._add_input_array("wdot_sensor", "wdot_sensor", N_CIR, "m/s", "rate of w_sensor seen by the moving sensor")
-
-    def _add_output(self, name: str, key: str, index: int | None, unit: str, text: str) -> None:
-        def get() -> float:
-            value = self._outputs()[key]
-            return float(value if index is None else value[index])
-
-        var = Real(name, causality=Fmi2Causality.output, description=text, getter=get)
-        self._add(var, unit)
-        self._out_slot[var.value_reference] = (key, index)
-
-    # --- batched getReal / setReal ------------------------------------------------------
-    # pythonfmu calls one Python getter (setter) per variable; a master moves dozens of values
-    # per step. These serve a list of outputs (inputs) with one array operation; the values
-    # are the same floats the getters return. Any other list goes the per-variable way.
-    def get_real(self, vrs: list[int]) -> list[float]:
-        key = tuple(vrs)
-        plan = self._get_plans.get(key, False)
-        if plan is False:
-            plan = self._get_plans[key] = _flat_plan(vrs, self._out_slot, self._flat_layout())
-        if plan is None:
-            return super().get_real(vrs)
-        out = self._outputs()
-        flat = out.get("_flat")
-        if flat is None:
-            flat = out["_flat"] = np.concatenate([np.atleast_1d(out[k]) for k in FLAT_OUTPUTS]).astype(float)
-        return flat.take(plan).tolist()
-
-    def set_real(self, vrs: list[int], values: list[float]) -> None:
-        key = tuple(vrs)
-        plan = self._set_plans.get(key, False)
-        if plan is False:
-            plan = self._set_plans[key] = _group_plan(vrs, self._in_slot)
-        if plan is None:
-            return super().set_real(vrs, values)
-        vals = np.asarray(values, dtype=float)
-        for array, idx, pos in plan:
-            getattr(self._u, array)[idx] = vals[pos]
-        self._out = None  # outputs have direct feedthrough from these inputs
-
-    def _flat_layout(self) -> dict[str, int]:
-        offsets, n = {}, 0
-        for k in FLAT_OUTPUTS:
-            offsets[k] = n
-            n += FLAT_SIZES[k]
-        return offsets
+        self.add_input_array("voltage", N_CIR, "V", "voltage deviation applied to circuit")
+        self.add_input_array("voltage_rate", N_CIR, "V/s", "rate of voltage through the step, 0 = hold")
+        self.add_input_array("w_magnet", N_MAG, "m", "guideway surface displacement under magnet, down +")
+        self.add_input_array("wdot_magnet", N_MAG, "m/s", "rate of w_magnet seen by the moving magnet")
+        self.add_input_array("w_sensor", N_CIR, "m", "guideway surface displacement under sensor, down +")
+        self.add_input_array("wdot_sensor", N_CIR, "m/s", "rate of w_sensor seen by the moving sensor")
 
     def _register_outputs(self) -> None:
         arrays = [
@@ -209,10 +126,9 @@ class MaglevVehicle(Fmi2Slave):
             ("bogie_acc", N_BOG, "m/s2", "heave acceleration of the bogie, down +"),
         ]
         for key, n, unit, text in arrays:
-            for i in range(n):
-                self._add_output(f"{key}[{i + 1}]", key, i, unit, f"{text} ({i + 1})")
-        self._add_output("carbody_acc", "carbody_acc", None, "m/s2", "car body heave acceleration, down +")
-        self._add_output("carbody_pitch_acc", "carbody_pitch_acc", None, "rad/s2", "car body pitch acceleration")
+            self.add_output_array(key, n, unit, text)
+        self.add_output("carbody_acc", "carbody_acc", None, "m/s2", "car body heave acceleration, down +")
+        self.add_output("carbody_pitch_acc", "carbody_pitch_acc", None, "rad/s2", "car body pitch acceleration")
         contact = Integer(
             "contact_magnet",
             causality=Fmi2Causality.output,
@@ -220,7 +136,7 @@ class MaglevVehicle(Fmi2Slave):
             description="0, or the number of the first magnet whose total gap z0 + airgap <= 0 (it hit the rail)",
             getter=lambda: int(self._outputs()["contact_magnet"]),
         )
-        self._add(contact, "")
+        self.add_variable(contact, "")
 
     # --- model evaluation ---------------------------------------------------------------
     def params(self) -> model.VehicleParams:
@@ -238,107 +154,41 @@ class MaglevVehicle(Fmi2Slave):
     def _car_position(self, t: float) -> float:
         return self._par["x_car0"] + self._par["speed"] * (t - self._t0)
 
+    def _parameter_problems(self) -> list[str]:
+        return parameter_problems(self._par)
+
     # --- FMI functions ----------------------------------------------------------------------
-    def setup_experiment(self, start_time: float, stop_time: float | None = None, tolerance: float | None = None) -> None:
-        self._t0 = self._t = float(start_time)
-
-    def exit_initialization_mode(self) -> None:
-        problems = parameter_problems(self._par)
-        if problems:
-            for text in problems:
-                self.log(f"{self.instance_name}: bad parameter: {text}", Fmi2Status.error)
-            # pythonfmu turns any exception into fmi2Fatal; the log lines above say why.
-            raise ValueError("; ".join(problems))
-        self._out = None
-
     def do_step(self, current_time: float, step_size: float) -> bool:
         p = self.params()
-        n = substeps(step_size, self._par["max_substep"])
+        n = support.substeps(step_size, self._par["max_substep"])
         y = model.advance(self._y, self._u, step_size, p, n)
         if not np.all(np.isfinite(y)):
-            self.log(f"t = {current_time + step_size:.6f} s: vehicle state became non-finite; step rejected", Fmi2Status.error)
+            self.log_error(f"t = {current_time + step_size:.6f} s: vehicle state became non-finite; step rejected")
             return False
         self._y, self._t, self._out = y, current_time + step_size, None
         hit = int(self._outputs()["contact_magnet"])
         if hit:
             j = (hit - 1) // 4 + 1
-            self.log(
+            self.log_error(
                 f"t = {self._t:.6f} s: magnet {hit} (bogie {j}) touched the rail at x = "
-                f"{self._outputs()['x_magnet'][hit - 1]:.3f} m (total gap <= 0)",
-                Fmi2Status.error,
+                f"{self._outputs()['x_magnet'][hit - 1]:.3f} m (total gap <= 0)"
             )
             return False
         return True
 
-    # --- FMU state (rollback and serialisation) ---------------------------------------------
-    def _get_fmu_state(self) -> dict[str, Any]:
-        """A JSON-ready snapshot: floats survive json exactly (repr round-trips)."""
-        return {
-            "y": self._y.tolist(),
-            "t": self._t,
-            "t0": self._t0,
-            "par": dict(self._par),
-            "u": {k: getattr(self._u, k).tolist() for k in INPUT_ARRAYS},
-        }
+    # --- FMU state (rollback and serialisation: support.MaglevSlave) ----------------------------
+    def _state_arrays(self) -> dict[str, np.ndarray]:
+        return {"y": self._y, **{k: getattr(self._u, k) for k in INPUT_ARRAYS}}
 
-    def _set_fmu_state(self, state: dict[str, Any]) -> None:
-        self._y = np.array(state["y"], dtype=float)
-        self._t, self._t0 = float(state["t"]), float(state["t0"])
-        self._par = dict(state["par"])
-        self._u = model.VehicleInputs(**{k: np.array(v, dtype=float) for k, v in state["u"].items()})
-        self._params, self._out = None, None
-
-    @staticmethod
-    def _fmu_state_to_bytes(state: dict[str, Any]) -> bytes:
-        return json.dumps(state).encode("utf-8")
-
-    @staticmethod
-    def _fmu_state_from_bytes(data: bytes) -> dict[str, Any]:
-        return json.loads(data.decode("utf-8"))
+    def _restore_arrays(self, arrays: dict[str, np.ndarray]) -> None:
+        self._y = arrays.pop("y")
+        self._u = model.VehicleInputs(**arrays)
+        self._out = None
 
     # --- interface metadata used by fmus/build.py -------------------------------------------
     def output_dependencies(self) -> dict[str, list[str]]:
         """Inputs each output depends on directly (feedthrough), for ModelStructure."""
         return vehicle_dependencies(model.VehicleParams())
-
-
-INPUT_ARRAYS = ("voltage", "voltage_rate", "w_magnet", "wdot_magnet", "w_sensor", "wdot_sensor")
-# real outputs in the order of the flat vector that get_real serves lists of outputs from
-FLAT_SIZES = {
-    "force": N_MAG,
-    "force_rate": N_MAG,
-    "x_magnet": N_MAG,
-    "airgap": N_MAG,
-    "x_sensor": N_CIR,
-    "gap": N_CIR,
-    "gap_rate": N_CIR,
-    "acc": N_CIR,
-    "current": N_CIR,
-    "bogie_acc": N_BOG,
-    "carbody_acc": 1,
-    "carbody_pitch_acc": 1,
-}
-FLAT_OUTPUTS = tuple(FLAT_SIZES)
-
-
-def _flat_plan(vrs: list[int], slots: dict[int, tuple[str, int | None]], offsets: dict[str, int]) -> np.ndarray | None:
-    """Positions in the flat output vector of the outputs ``vrs`` (None: not all are outputs)."""
-    if not all(vr in slots for vr in vrs):
-        return None
-    return np.array([offsets[k] + (i or 0) for k, i in (slots[vr] for vr in vrs)], dtype=np.intp)
-
-
-def _group_plan(vrs: list[int], slots: dict[int, tuple[str, int]]) -> list | None:
-    """``[(array, indices, positions in vrs)]`` of the inputs ``vrs`` (None: not all are inputs)."""
-    if not all(vr in slots for vr in vrs):
-        return None
-    groups: dict[str, tuple[list[int], list[int]]] = {}
-    for pos, vr in enumerate(vrs):
-        array, i = slots[vr]
-        idx, where = groups.setdefault(array, ([], []))
-        idx.append(i)
-        where.append(pos)
-    return [(a, np.array(i, dtype=np.intp), np.array(w, dtype=np.intp)) for a, (i, w) in groups.items()]
 
 
 def build_params(par: dict[str, Any]) -> model.VehicleParams:

@@ -1,0 +1,426 @@
+"""What the four maglev FMU wrappers share: a pythonfmu ``Fmi2Slave`` base class and pure helpers.
+
+One source, one module name per FMU (pythonfmu issue 228): ``fmus/build.py`` ships this file
+inside every FMU as ``resources/<fmu>_fmu_support.py`` (``maglev_vehicle_fmu_support.py``,
+``maglev_guideway_fmu_support.py``, ...) and, in the staged copies of the wrapper script and
+the model module, rewrites the import lines
+
+    import fmus.maglev_fmu_support as support
+    from fmus.maglev_fmu_support import ...
+
+to that FMU's own name. Inside an FMU the support module therefore always comes from that
+FMU's ``resources/``, and two maglev FMUs built from different versions of this file never
+find each other's copy in ``sys.modules``. In the source tree the same lines import this
+file as the package module ``fmus.maglev_fmu_support``.
+
+Only the standard library, numpy and pythonfmu at import time (``discretise`` imports scipy
+when called); nothing from the rest of the project.
+
+- :class:`MaglevSlave`: variable registration (units recorded for fmus/build.py), batched
+  ``getReal``/``setReal`` fast paths, parameter checks with one log line per problem in
+  ``exitInitializationMode``, and FMU state snapshots serialised with JSON.
+- :class:`ChannelController`: eight linear controller channels on that base (the UTM-01 and
+  PID controller FMUs differ only in their parameters and matrices).
+- Pure helpers: :func:`substeps`, the plans of the batched calls, and the linear channel
+  algebra (:class:`StateSpace`, :func:`discretise`, :func:`advance`, ...) that the
+  controller model modules import.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import OrderedDict
+from dataclasses import asdict
+from typing import Any, NamedTuple
+
+import numpy as np
+from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability, Real
+from pythonfmu.enums import Fmi2Status
+
+
+# --- pure helpers ------------------------------------------------------------------------------
+def substeps(step_s: float, max_substep_s: float) -> int:
+    """Number of equal RK4 sub-steps so that none is longer than ``max_substep_s``."""
+    return max(1, math.ceil(step_s / max_substep_s - 1e-9))
+
+
+def flat_plan(vrs: list[int], slots: dict[int, tuple[str, int | None]], offsets: dict[str, int]) -> np.ndarray | None:
+    """Positions in the flat output vector of the outputs ``vrs`` (None: not all are outputs)."""
+    if not all(vr in slots for vr in vrs):
+        return None
+    return np.array([offsets[k] + (i or 0) for k, i in (slots[vr] for vr in vrs)], dtype=np.intp)
+
+
+def group_plan(vrs: list[int], slots: dict[int, tuple[str, int]]) -> list | None:
+    """``[(array, indices, positions in vrs)]`` of the inputs ``vrs`` (None: not all are inputs)."""
+    if not all(vr in slots for vr in vrs):
+        return None
+    groups: dict[str, tuple[list[int], list[int]]] = {}
+    for pos, vr in enumerate(vrs):
+        array, i = slots[vr]
+        idx, where = groups.setdefault(array, ([], []))
+        idx.append(i)
+        where.append(pos)
+    return [(a, np.array(i, dtype=np.intp), np.array(w, dtype=np.intp)) for a, (i, w) in groups.items()]
+
+
+# --- linear controller channels (used by both controller model modules) ------------------------
+class StateSpace(NamedTuple):
+    """One controller channel: x' = A x + B y, dv = C x + D y, y = (a, g)."""
+
+    A: np.ndarray  # (n, n)
+    B: np.ndarray  # (n, 2)
+    C: np.ndarray  # (n,)
+    D: np.ndarray  # (2,)
+
+
+def channel_parameter_problems(values: dict[str, float], time_constants: tuple[str, ...], gains_reason: str = "") -> list[str]:
+    """A readable message for every impossible controller parameter (empty when all are fine).
+
+    Every value must be finite, the ``time_constants`` > 0 s, and, if ``gains_reason`` is
+    given, every other value >= 0 (the message gives that reason).
+    """
+    problems = []
+    for name, value in values.items():
+        if not np.isfinite(value):
+            problems.append(f"{name} = {value!r} must be finite")
+        elif name in time_constants:
+            if value <= 0:
+                problems.append(f"{name} = {value!r} is a time constant and must be > 0 s")
+        elif gains_reason and value < 0:
+            problems.append(f"{name} = {value!r} must be >= 0 ({gains_reason})")
+    return problems
+
+
+def measurements(acc: np.ndarray, gap: np.ndarray) -> np.ndarray:
+    """Stack the measured (acceleration, gap) of the channels into y of shape (channels, 2)."""
+    return np.stack((acc, gap), axis=-1)
+
+
+def voltage(x: np.ndarray, y: np.ndarray, ss: StateSpace) -> np.ndarray:
+    """Voltage deviation of each channel [V]; ``x`` (channels, n), ``y`` (channels, 2)."""
+    return x @ ss.C + y @ ss.D
+
+
+def derivatives(x: np.ndarray, y: np.ndarray, ss: StateSpace) -> np.ndarray:
+    """State rates (channels, n) for states ``x`` (channels, n) and measurements ``y`` (channels, 2)."""
+    return x @ ss.A.T + y @ ss.B.T
+
+
+class Discretised(NamedTuple):
+    """Exact discretisation over a step h with inputs linear in time (first-order hold).
+
+    x(h) = Phi x(0) + Gamma0 y(0) + Gamma1 ydot, exact for y(t) = y(0) + ydot t.
+    """
+
+    Phi: np.ndarray
+    Gamma0: np.ndarray
+    Gamma1: np.ndarray
+
+
+def discretise(ss: StateSpace, h: float) -> Discretised:
+    """Exact step matrices over ``h`` [s] from one matrix exponential of the augmented system."""
+    from scipy.linalg import expm
+
+    n, m = ss.B.shape
+    big = np.zeros((n + 2 * m, n + 2 * m))
+    big[:n, :n] = ss.A * h
+    big[:n, n : n + m] = ss.B * h
+    big[n : n + m, n + m :] = np.eye(m) * h
+    e = expm(big)
+    # Augmented state (x, y, ydot) with y' = ydot, ydot' = 0: exp(M h) maps it over h.
+    return Discretised(e[:n, :n], e[:n, n : n + m], e[:n, n + m :])
+
+
+def advance(x: np.ndarray, y: np.ndarray, ydot: np.ndarray, disc: Discretised) -> np.ndarray:
+    """New states (channels, n) after one step of ``disc`` with measurements ``y + ydot * tau``."""
+    return x @ disc.Phi.T + y @ disc.Gamma0.T + ydot @ disc.Gamma1.T
+
+
+# --- the Fmi2Slave base class ------------------------------------------------------------------
+class MaglevSlave(Fmi2Slave):
+    """Base of the maglev FMUs: parameters in ``self._par``, time ``self._t`` (start ``self._t0``).
+
+    A subclass registers its variables with :meth:`add_parameter`, :meth:`add_input_array`
+    and :meth:`add_output` / :meth:`add_output_array` (value references follow the order of
+    the calls), and provides
+
+    - ``_input_array(key)``: the numpy array that holds the inputs registered under ``key``;
+    - ``_outputs()``: every output at the current time, ``{key: array or scalar}``;
+    - ``_parameter_problems()``: a readable message for every impossible parameter;
+    - ``_state_arrays()`` / ``_restore_arrays(arrays)``: the numpy state of a snapshot;
+    - ``do_step`` and ``output_dependencies`` (for fmus/build.py);
+
+    and may override the hooks :meth:`parameters_changed` and :meth:`inputs_changed`.
+    The batched ``getReal`` serves lists of real outputs from one flat vector: the arrays
+    ``_outputs()[key]`` of the registered outputs, in the order of registration.
+    """
+
+    author = "maglev-cosim"
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        self.units: dict[str, str] = {}  # variable name -> unit, added to the XML by fmus/build.py
+        self._par: dict[str, Any] = {}
+        self._t0 = 0.0
+        self._t = 0.0
+        self._out: dict[str, Any] | None = None  # cached outputs, where a subclass caches them
+        # batched getReal/setReal (see get_real): value reference -> place in the outputs / inputs
+        self._out_slot: dict[int, tuple[str, int | None]] = {}
+        self._in_slot: dict[int, tuple[str, int]] = {}
+        self._get_plans: dict[tuple[int, ...], np.ndarray | None] = {}
+        self._set_plans: dict[tuple[int, ...], list | None] = {}
+        self._flat_sizes: dict[str, int] = {}  # output key -> size, in the order of registration
+
+    # --- hooks ---------------------------------------------------------------------------------
+    def parameters_changed(self) -> None:
+        """Called when a parameter is set or a snapshot brings other parameters: drop derived data."""
+
+    def inputs_changed(self) -> None:
+        """Called after inputs are set (outputs with direct feedthrough must be recomputed)."""
+
+    # --- variable registration -----------------------------------------------------------------
+    def add_variable(self, var: Any, unit: str) -> None:
+        """Register ``var`` (flat name) and remember its unit for the model description."""
+        self.register_variable(var, nested=False)
+        if unit:
+            self.units[var.name] = unit
+
+    def add_parameter(self, name: str, unit: str, description: str, kind: type = Real) -> None:
+        """A fixed parameter stored in ``self._par[name]`` (Real, Integer, Boolean or String)."""
+
+        def set_par(value: Any, key: str = name) -> None:
+            self._par[key] = value
+            self.parameters_changed()
+
+        var = kind(
+            name,
+            causality=Fmi2Causality.parameter,
+            variability=Fmi2Variability.fixed,
+            description=description,
+            getter=lambda key=name: self._par[key],
+            setter=set_par,
+        )
+        self.add_variable(var, unit)
+
+    def add_input_array(self, name: str, n: int, unit: str, text: str, key: str = "", item: str = " ({})") -> None:
+        """Real inputs ``name[1..n]``, elements of ``self._input_array(key or name)``; descriptions
+        ``text + item.format(i)``."""
+        key = key or name
+        for i in range(n):
+
+            def set_in(value: float, i: int = i) -> None:
+                self._input_array(key)[i] = value
+                self.inputs_changed()
+
+            var = Real(
+                f"{name}[{i + 1}]",
+                causality=Fmi2Causality.input,
+                description=text + item.format(i + 1),
+                getter=lambda i=i: float(self._input_array(key)[i]),
+                setter=set_in,
+            )
+            self.add_variable(var, unit)
+            self._in_slot[var.value_reference] = (key, i)
+
+    def add_output(self, name: str, key: str, index: int | None, unit: str, text: str) -> None:
+        """A real output: ``self._outputs()[key]``, element ``index`` (None: a scalar)."""
+
+        def get() -> float:
+            value = self._outputs()[key]
+            return float(value if index is None else value[index])
+
+        var = Real(name, causality=Fmi2Causality.output, description=text, getter=get)
+        self.add_variable(var, unit)
+        self._out_slot[var.value_reference] = (key, index)
+        self._flat_sizes[key] = max(self._flat_sizes.get(key, 0), 1 if index is None else index + 1)
+
+    def add_output_array(self, key: str, n: int, unit: str, text: str, item: str = " ({})") -> None:
+        """Real outputs ``key[1..n]``, elements of ``self._outputs()[key]``."""
+        for i in range(n):
+            self.add_output(f"{key}[{i + 1}]", key, i, unit, text + item.format(i + 1))
+
+    # --- batched getReal / setReal -------------------------------------------------------------
+    # pythonfmu calls one Python getter (setter) per variable; a master moves dozens of values
+    # per step. These serve a list of outputs (inputs) with one array operation; the values
+    # are the same floats the getters return. Any other list goes the per-variable way.
+    def get_real(self, vrs: list[int]) -> list[float]:
+        key = tuple(vrs)
+        plan = self._get_plans.get(key, False)
+        if plan is False:
+            offsets = dict(zip(self._flat_sizes, np.cumsum([0, *self._flat_sizes.values()]).tolist()))
+            plan = self._get_plans[key] = flat_plan(vrs, self._out_slot, offsets)
+        if plan is None:
+            return super().get_real(vrs)
+        out = self._outputs()
+        flat = out.get("_flat")
+        if flat is None:
+            flat = out["_flat"] = np.concatenate([np.atleast_1d(out[k]) for k in self._flat_sizes]).astype(float)
+            if flat.size != sum(self._flat_sizes.values()):  # every element of an output array must be registered
+                raise ValueError(f"outputs {dict(self._flat_sizes)} do not match the arrays of _outputs()")
+        return flat.take(plan).tolist()
+
+    def set_real(self, vrs: list[int], values: list[float]) -> None:
+        key = tuple(vrs)
+        plan = self._set_plans.get(key, False)
+        if plan is False:
+            plan = self._set_plans[key] = group_plan(vrs, self._in_slot)
+        if plan is None:
+            return super().set_real(vrs, values)
+        vals = np.asarray(values, dtype=float)
+        for array, idx, pos in plan:
+            self._input_array(array)[idx] = vals[pos]
+        self.inputs_changed()
+
+    # --- FMI functions -------------------------------------------------------------------------
+    def setup_experiment(self, start_time: float, stop_time: float | None = None, tolerance: float | None = None) -> None:
+        self._t0 = self._t = float(start_time)
+
+    def exit_initialization_mode(self) -> None:
+        problems = self._parameter_problems()
+        if problems:
+            for text in problems:
+                self.log_error(f"{self.instance_name}: bad parameter: {text}")
+            # pythonfmu turns any exception into fmi2Fatal; the log lines above say why.
+            raise ValueError("; ".join(problems))
+        self._out = None
+
+    def log_error(self, text: str) -> None:
+        """Log ``text`` with status fmi2Error (the only way to say why a call fails)."""
+        self.log(text, Fmi2Status.error)
+
+    # --- FMU state (rollback and serialisation) --------------------------------------------------
+    def _get_fmu_state(self) -> dict[str, Any]:
+        """A JSON-ready snapshot: floats survive json exactly (repr round-trips)."""
+        arrays = self._state_arrays()
+        return {
+            "t": self._t,
+            "t0": self._t0,
+            "par": dict(self._par),
+            "arrays": {k: v.tolist() for k, v in arrays.items()},
+            "shapes": {k: list(v.shape) for k, v in arrays.items()},
+        }
+
+    def _set_fmu_state(self, state: dict[str, Any]) -> None:
+        if state["par"] != self._par:
+            self._par = dict(state["par"])
+            self.parameters_changed()
+        self._t, self._t0 = float(state["t"]), float(state["t0"])
+        shapes = state["shapes"]
+        self._restore_arrays({k: np.array(v, dtype=float).reshape(shapes[k]) for k, v in state["arrays"].items()})
+
+    @staticmethod
+    def _fmu_state_to_bytes(state: dict[str, Any]) -> bytes:
+        return json.dumps(state).encode("utf-8")
+
+    @staticmethod
+    def _fmu_state_from_bytes(data: bytes) -> dict[str, Any]:
+        return json.loads(data.decode("utf-8"))
+
+
+# --- eight linear controller channels ------------------------------------------------------------
+CONTROLLER_INPUTS = (
+    ("acc", "m/s2", "absolute sensor acceleration, down +"),
+    ("gap", "m", "sensor air gap deviation"),
+    ("acc_rate", "m/s3", "time rate of acc, for a first-order hold inside the step (0: hold acc)"),
+    ("gap_rate", "m/s", "time rate of gap, for a first-order hold inside the step (0: hold gap)"),
+)
+
+
+class ChannelController(MaglevSlave):
+    """Eight linear channels: measured (acc, gap) of each circuit in, voltage deviation out.
+
+    Each doStep advances the channels exactly for measurements linear in time
+    (``acc + acc_rate*tau``, ``gap + gap_rate*tau``; rates default to 0, i.e. held inputs),
+    with the step matrices cached per step size. A subclass sets ``PARAMS`` (the model's
+    parameter dataclass, which raises ValueError listing every impossible value),
+    ``N_STATES`` (states per channel) and ``FEEDTHROUGH`` (the inputs with a nonzero column
+    of D), and defines :meth:`matrices` and :meth:`parameter_text`.
+    """
+
+    N_CHANNELS = 8
+    CACHE_SIZE = 8  # step sizes whose exact step matrices are kept (a master rarely uses more)
+    PARAMS: type
+    N_STATES: int
+    FEEDTHROUGH: tuple[str, ...]
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        n = self.N_CHANNELS
+        self._par = asdict(self.PARAMS())
+        self._ss: StateSpace | None = None
+        self._steps: OrderedDict[float, Discretised] = OrderedDict()
+        self._u = {name: np.zeros(n) for name, _, _ in CONTROLLER_INPUTS}
+        self._x = np.zeros((n, self.N_STATES))
+        for name in list(self._par):
+            self.add_parameter(name, *self.parameter_text(name))
+        for name, unit, text in CONTROLLER_INPUTS:
+            self.add_input_array(name, n, unit, text, item=", channel {}")
+        self.add_output_array("voltage", n, "V", "voltage deviation commanded to circuit", item=" {}")
+
+    def matrices(self, p: Any) -> StateSpace:
+        """The channel's matrices for parameters ``p`` (an instance of ``PARAMS``)."""
+        raise NotImplementedError
+
+    def parameter_text(self, name: str) -> tuple[str, str]:
+        """(unit, description) of parameter ``name``."""
+        raise NotImplementedError
+
+    def parameters_changed(self) -> None:
+        self._ss = None
+        self._steps.clear()  # step matrices depend on the parameters
+
+    def _input_array(self, key: str) -> np.ndarray:
+        return self._u[key]
+
+    def _params(self) -> Any:
+        return self.PARAMS(**{k: float(v) for k, v in self._par.items()})
+
+    def _parameter_problems(self) -> list[str]:
+        try:
+            self._params()
+        except ValueError as exc:
+            return str(exc).split("; ")
+        return []
+
+    def state_space(self) -> StateSpace:
+        """The channel's matrices from the FMU parameters (raises ValueError if impossible)."""
+        if self._ss is None:
+            self._ss = self.matrices(self._params())
+        return self._ss
+
+    def _step_matrices(self, h: float) -> Discretised:
+        """Exact step matrices for step ``h`` [s], computed once per step size."""
+        if h in self._steps:
+            self._steps.move_to_end(h)
+        else:
+            self._steps[h] = discretise(self.state_space(), h)
+            if len(self._steps) > self.CACHE_SIZE:
+                self._steps.popitem(last=False)
+        return self._steps[h]
+
+    def _outputs(self) -> dict[str, np.ndarray]:
+        # Cheap (8 x n): recomputed on every read, so it always reflects the current inputs.
+        return {"voltage": voltage(self._x, measurements(self._u["acc"], self._u["gap"]), self.state_space())}
+
+    def do_step(self, current_time: float, step_size: float) -> bool:
+        y = measurements(self._u["acc"], self._u["gap"])
+        ydot = measurements(self._u["acc_rate"], self._u["gap_rate"])
+        x = advance(self._x, y, ydot, self._step_matrices(step_size))
+        if not np.all(np.isfinite(x)):
+            self.log_error(f"t = {current_time + step_size:.6f} s: controller state became non-finite")
+            return False
+        self._x, self._t = x, current_time + step_size
+        return True
+
+    def _state_arrays(self) -> dict[str, np.ndarray]:
+        return {"x": self._x, **self._u}
+
+    def _restore_arrays(self, arrays: dict[str, np.ndarray]) -> None:
+        self._x = arrays.pop("x")
+        self._u = arrays
+
+    def output_dependencies(self) -> dict[str, list[str]]:
+        """voltage[c] = C x + D y: it depends directly on the ``FEEDTHROUGH`` inputs of channel c."""
+        return {f"voltage[{i + 1}]": [f"{name}[{i + 1}]" for name in self.FEEDTHROUGH] for i in range(self.N_CHANNELS)}
