@@ -325,6 +325,8 @@ def ensure_fmus(out_dir: Path | str | None = None, keys: tuple[str, ...] | list[
     stale = [key for key, path in paths.items() if is_stale(path, SPECS[key])]
     if stale:
         out = paths[stale[0]].parent
+        # say so: the first run on a fresh checkout pauses here for a few seconds
+        print(f"maglev: building FMUs {', '.join(stale)} into {out} ...", file=sys.stderr, flush=True)
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(PROJECT_ROOT), env.get("PYTHONPATH")]))
         cmd = [sys.executable, "-m", "fmus.build", "--out", str(out), "--only", *stale]
