@@ -177,8 +177,11 @@ class MaglevSlave(Fmi2Slave):
     def parameters_changed(self) -> None:
         """Called when a parameter is set or a snapshot brings other parameters: drop derived data."""
 
-    def inputs_changed(self) -> None:
-        """Called after inputs are set (outputs with direct feedthrough must be recomputed)."""
+    def inputs_changed(self, keys: set[str] | None = None) -> None:
+        """Called after inputs are set (outputs with direct feedthrough must be recomputed).
+
+        ``keys``: the input arrays (``_input_array`` keys) whose values changed; None: any.
+        The batched ``setReal`` calls it only when some value changed (bit for bit)."""
 
     # --- variable registration -----------------------------------------------------------------
     def add_variable(self, var: Any, unit: str) -> None:
@@ -212,7 +215,7 @@ class MaglevSlave(Fmi2Slave):
 
             def set_in(value: float, i: int = i) -> None:
                 self._input_array(key)[i] = value
-                self.inputs_changed()
+                self.inputs_changed({key})
 
             var = Real(
                 f"{name}[{i + 1}]",
@@ -245,21 +248,38 @@ class MaglevSlave(Fmi2Slave):
     # pythonfmu calls one Python getter (setter) per variable; a master moves dozens of values
     # per step. These serve a list of outputs (inputs) with one array operation; the values
     # are the same floats the getters return. Any other list goes the per-variable way.
+    @property
+    def _flat_offsets(self) -> dict[str, int]:
+        """Output key -> start of its values in the flat output vector."""
+        offsets = self.__dict__.get("_flat_offsets_cache")
+        if offsets is None:
+            sizes = self._flat_sizes
+            offsets = self.__dict__["_flat_offsets_cache"] = dict(zip(sizes, np.cumsum([0, *sizes.values()]).tolist()))
+        return offsets
+
+    def _concatenate_outputs(self, out: dict[str, Any]) -> np.ndarray:
+        """The registered outputs of ``out`` as one flat float vector, in registration order."""
+        flat = np.concatenate([np.atleast_1d(out[k]) for k in self._flat_sizes]).astype(float)
+        if flat.size != sum(self._flat_sizes.values()):  # every element of an output array must be registered
+            raise ValueError(f"outputs {dict(self._flat_sizes)} do not match the arrays of _outputs()")
+        return flat
+
+    def _flat_outputs(self) -> np.ndarray:
+        """Every registered real output at the current time as one vector (cached with ``_outputs()``)."""
+        out = self._outputs()
+        flat = out.get("_flat")
+        if flat is None:
+            flat = out["_flat"] = self._concatenate_outputs(out)
+        return flat
+
     def get_real(self, vrs: list[int]) -> list[float]:
         key = tuple(vrs)
         plan = self._get_plans.get(key, False)
         if plan is False:
-            offsets = dict(zip(self._flat_sizes, np.cumsum([0, *self._flat_sizes.values()]).tolist()))
-            plan = self._get_plans[key] = flat_plan(vrs, self._out_slot, offsets)
+            plan = self._get_plans[key] = flat_plan(vrs, self._out_slot, self._flat_offsets)
         if plan is None:
             return super().get_real(vrs)
-        out = self._outputs()
-        flat = out.get("_flat")
-        if flat is None:
-            flat = out["_flat"] = np.concatenate([np.atleast_1d(out[k]) for k in self._flat_sizes]).astype(float)
-            if flat.size != sum(self._flat_sizes.values()):  # every element of an output array must be registered
-                raise ValueError(f"outputs {dict(self._flat_sizes)} do not match the arrays of _outputs()")
-        return flat.take(plan).tolist()
+        return self._flat_outputs().take(plan).tolist()
 
     def set_real(self, vrs: list[int], values: list[float]) -> None:
         key = tuple(vrs)
@@ -269,9 +289,14 @@ class MaglevSlave(Fmi2Slave):
         if plan is None:
             return super().set_real(vrs, values)
         vals = np.asarray(values, dtype=float)
+        changed = set()
         for array, idx, pos in plan:
-            self._input_array(array)[idx] = vals[pos]
-        self.inputs_changed()
+            target, new = self._input_array(array), vals[pos]
+            if target[idx].tobytes() != new.tobytes():  # bit for bit: an equal value changes nothing
+                target[idx] = new
+                changed.add(array)
+        if changed:
+            self.inputs_changed(changed)
 
     # --- FMI functions -------------------------------------------------------------------------
     def setup_experiment(self, start_time: float, stop_time: float | None = None, tolerance: float | None = None) -> None:

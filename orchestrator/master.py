@@ -222,6 +222,13 @@ class FmuUnit:
         self.failed = False  # an FMI call returned error or fatal
         self.parameters = spec.parameters
         self._refs_cache: dict[tuple[int, ...], tuple[Any, Any, np.ndarray]] = {}
+        # the last getReal's references and values, valid until the next call that can change
+        # an output (setReal, doStep, state set or any other FMI call)
+        self._read: tuple[tuple[int, ...], np.ndarray] | None = None
+        # a setReal held back by set(defer=True): sent before the next call, dropped if the next
+        # call is a setReal of (at least) the same references, which would overwrite it anyway
+        self._pending: tuple[list[int], np.ndarray] | None = None
+        self._covers: dict[tuple[tuple[int, ...], tuple[int, ...]], bool] = {}
 
     # interface checks ------------------------------------------------------------------
     def require(self, var: str, causality: str, what: str) -> Any:
@@ -272,6 +279,10 @@ class FmuUnit:
         run-time failure of the FMU."""
         from fmpy.fmi1 import FMICallException
 
+        if self._pending is not None:
+            self._flush()
+        if method != "fmi2GetReal":
+            self._read = None
         try:
             return getattr(self.slave, method)(*args, **kwargs)
         except FMICallException as exc:
@@ -307,20 +318,52 @@ class FmuUnit:
         return buf
 
     def get(self, refs: list[int]) -> np.ndarray:
+        """Values of the real variables ``refs``. Reading the same list again with no call in
+        between that can change an output returns the values read (outputs are functions of
+        the state and the inputs), without a call."""
+        key = tuple(refs)
+        if self._read is not None and self._read[0] == key and self._pending is None:
+            return self._read[1].copy()
         vr, values, view = self._buffers(refs)
         self.call("fmi2GetReal", self.slave.component, vr, len(refs), values)
+        self._read = (key, view.copy())
         return view.copy()
 
-    def set(self, refs: list[int], values: np.ndarray) -> None:
+    def set(self, refs: list[int], values: np.ndarray, defer: bool = False) -> None:
+        """Set the real inputs ``refs``; ``defer``: hold the call back until the next call to
+        this unit (and drop it if that call sets the same inputs again)."""
+        if self._pending is not None:
+            if self._covered(self._pending[0], refs):
+                self._pending = None
+            else:
+                self._flush()
+        if defer:
+            self._pending = (refs, np.array(values, dtype=float))
+            return
         vr, buf, view = self._buffers(refs)
         view[:] = values
         self.call("fmi2SetReal", self.slave.component, vr, len(refs), buf)
+
+    def _covered(self, pending: list[int], refs: list[int]) -> bool:
+        key = (tuple(pending), tuple(refs))
+        hit = self._covers.get(key)
+        if hit is None:
+            hit = self._covers[key] = set(pending) <= set(refs)
+        return hit
+
+    def _flush(self) -> None:
+        refs, values = self._pending
+        self._pending = None
+        self.set(refs, values)
 
     def do_step(self, t: float, h: float) -> bool:
         """True if the step was taken; False if the FMU discarded it (e.g. contact)."""
         from fmpy.fmi1 import FMICallException
         from fmpy.fmi2 import fmi2Discard
 
+        if self._pending is not None:
+            self._flush()
+        self._read = None
         try:
             self.slave.doStep(currentCommunicationPoint=t, communicationStepSize=h)
         except FMICallException as exc:
@@ -343,6 +386,7 @@ class FmuUnit:
         (fmpy's freeInstance does) while Python objects it created are still alive, e.g. the
         traceback of an FMU that failed, crashes the process at the next garbage collection.
         """
+        self._pending = self._read = None
         if self.slave is None:
             return
         # FMI 2.0: after an error or fatal status no further call is allowed; pythonfmu's
@@ -369,6 +413,25 @@ class Transfer:
     rate_dst_refs: list[int]  # matching destination rate inputs
     rate_index: list[int]  # index into src_refs of the connections with a rate input
     secant_dst_refs: list[int]  # rate inputs of every connection that has one
+    # further outputs of the source read with the same getReal at a communication point
+    # (what the sample needs; set by CoSimulation)
+    extra_refs: list[int] = field(default_factory=list)
+
+    @property
+    def get_refs(self) -> list[int]:
+        """What the exchange reads from the source in one getReal: values, rates, extras."""
+        return self.src_refs + self.rate_src_refs + self.extra_refs
+
+    @property
+    def zero_refs(self) -> list[int]:
+        """Rate inputs the exchange sets to 0 (the signal is held): only when the source
+        offers none of the rates."""
+        return [] if self.rate_src_refs else self.secant_dst_refs
+
+    @property
+    def set_refs(self) -> list[int]:
+        """What the exchange sets on the destination in one setReal: values, rates, zeros."""
+        return self.dst_refs + self.rate_dst_refs + self.zero_refs
 
 
 def exchange_plan(units: dict[str, FmuUnit], connections: list[Connection]) -> list[Transfer]:
@@ -472,7 +535,8 @@ class CoSimulation:
         self._vehicle_refs = {k: v.refs(names) for k, names in VEHICLE_CHANNELS.items()}
         self._voltage_refs = self.units["controller"].refs(_array("voltage", N_CIRCUITS))
         self._girder_refs = g.refs(["deflection_mid", "moment_mid"])
-        self._sample_plan = self._plan_sample()
+        self._sample_plan = self._plan_sample()  # adds extra_refs to the plan
+        self._batches = self._make_batches()
         self._fresh = False  # True right after exchange(): its values are the current outputs
         self.t = 0.0
 
@@ -494,19 +558,24 @@ class CoSimulation:
     def exchange(self) -> dict[int, np.ndarray]:
         """Move values along the plan at the current time (the consistent point); returns
         what each transfer moved."""
-        moved = {}
-        for n, tr in enumerate(self.plan):
-            src, dst = self.units[tr.src], self.units[tr.dst]
-            values = src.get(tr.src_refs)
-            dst.set(tr.dst_refs, values)
-            if tr.rate_src_refs:
-                dst.set(tr.rate_dst_refs, src.get(tr.rate_src_refs))
-            elif tr.secant_dst_refs:
-                dst.set(tr.secant_dst_refs, np.zeros(len(tr.secant_dst_refs)))
-            moved[n] = values
-        self._last_exchange = moved
+        moved, read = {}, {}
+        for n, (tr, get_refs, set_refs, n_moved, n_set) in enumerate(self._batches):
+            got = read[n] = self.units[tr.src].get(get_refs)  # values, rates, extras
+            if n_set > n_moved:  # rates, zeros for the held signals
+                values = np.zeros(n_set)
+                values[:n_moved] = got[:n_moved]
+            else:
+                values = got[:n_set]
+            self.units[tr.dst].set(set_refs, values)
+            moved[n] = got[: len(tr.src_refs)]
+        self._last_exchange, self._last_read = moved, read
         self._fresh = True
         return moved
+
+    def _make_batches(self) -> list[tuple[Transfer, list[int], list[int], int, int]]:
+        """Per transfer: the references of its one getReal and one setReal, how many of the
+        values read are set (values and rates) and how many inputs are set."""
+        return [(tr, tr.get_refs, tr.set_refs, len(tr.src_refs) + len(tr.rate_src_refs), len(tr.set_refs)) for tr in self.plan]
 
     def _set_secant_rates(
         self, start_values: dict[int, np.ndarray], end_values: dict[int, np.ndarray], h: float, dst: str | None
@@ -580,18 +649,24 @@ class CoSimulation:
         # Gauss-Seidel: after a unit has stepped, its outputs at t + h are made consistent
         # with what the units stepped before it now output (its direct feedthrough), and the
         # units still to step get the secant rates of those outputs over the step.
+        # The outputs read after a unit's step are kept: its inputs do not change again in
+        # this pass, so they are what it still outputs when a later unit takes them. The
+        # last unit's inputs are set with defer=True: the exchange that follows sets them again.
         stepped: list[str] = []
+        ends: dict[int, np.ndarray] = {}
+        last = self.system.step_order[-1]
         for name in self.system.step_order:
             if not self.units[name].do_step(t, h):
                 return name
             stepped.append(name)
             end = {}
-            for tr in self.plan:
-                if tr.dst == name and tr.src in stepped[:-1]:
-                    self.units[name].set(tr.dst_refs, self.units[tr.src].get(tr.src_refs))
             for n, tr in enumerate(self.plan):
+                if tr.dst == name and tr.src in stepped[:-1]:
+                    self.units[name].set(tr.dst_refs, ends[n], defer=name == last)
+            for n, (tr, get_refs, _s, _m, _n) in enumerate(self._batches):
                 if tr.src == name and tr.dst not in stepped:
-                    end[n] = self.units[name].get(tr.src_refs)
+                    # read what the next exchange reads (the unit may answer it without a call)
+                    end[n] = ends[n] = self.units[name].get(get_refs)[: len(tr.src_refs)]
             self._set_secant_rates(start_values, end, h, None)
         return None
 
@@ -603,50 +678,68 @@ class CoSimulation:
         return channels
 
     def _plan_sample(self) -> tuple[dict[str, list[int]], dict[str, np.ndarray]]:
-        """Which sampled outputs the exchange has just read (and no later input of the same
-        exchange can have changed, by the declared dependencies), and which to read.
+        """Which sampled outputs the exchange reads anyway (and no later input of the same
+        exchange can change, by the declared dependencies), which it can read along with a
+        transfer's getReal (``extra_refs``, added to the plan here), and which to read.
 
         Returns the references to read per unit and, per channel, the positions of its
-        values in ``[moved values of transfer 0, 1, ..., then the direct reads]``.
+        values in ``[what the getReal of transfer 0, 1, ... read, then the direct reads]``.
         """
         deps = {name: u.direct_dependencies() for name, u in self.units.items()}
-        available: dict[tuple[str, int], int] = {}
-        offset = 0
+        inputs = {
+            name: {v.valueReference for v in u.variables.values() if v.causality == "input"} for name, u in self.units.items()
+        }
+        names = {name: {v.valueReference: v.name for v in u.variables.values()} for name, u in self.units.items()}
+        changed_after = []  # per transfer: inputs of its source that the rest of the exchange sets
         for n, tr in enumerate(self.plan):
-            unit = self.units[tr.src]
-            by_ref = {v.valueReference: v for v in unit.variables.values()}
-            changed = set()  # inputs of this source that the rest of the exchange sets
+            changed: set[int] = set()
             for later in self.plan[n + 1 :]:
                 if later.dst == tr.src:
-                    changed |= set(later.dst_refs) | set(later.rate_dst_refs) | set(later.secant_dst_refs)
-            for k, ref in enumerate(tr.src_refs):
-                d = deps[tr.src].get(by_ref[ref].name)
-                d_refs = (
-                    {v.valueReference for v in unit.variables.values() if v.causality == "input"}
-                    if d is None
-                    else {unit.variables[name].valueReference for name in d}
-                )
-                if not (d_refs & changed):
-                    available.setdefault((tr.src, ref), offset + k)
-            offset += len(tr.src_refs)
+                    changed |= set(later.set_refs) | set(later.secant_dst_refs)
+            changed_after.append(changed)
+
+        def readable(n: int, ref: int) -> bool:
+            unit = self.units[self.plan[n].src]
+            d = deps[self.plan[n].src].get(names[self.plan[n].src][ref])
+            d_refs = inputs[self.plan[n].src] if d is None else {unit.variables[name].valueReference for name in d}
+            return not (d_refs & changed_after[n])
+
+        available: dict[tuple[str, int], tuple[int | str, int]] = {}
+        for n, tr in enumerate(self.plan):
+            for k, ref in enumerate(tr.src_refs + tr.rate_src_refs):
+                if readable(n, ref):
+                    available.setdefault((tr.src, ref), (n, k))
         direct: dict[str, list[int]] = {}
         for unit, refs in self._sample_channels().values():
             for ref in refs:
-                if (unit, ref) not in available and ref not in direct.setdefault(unit, []):
+                if (unit, ref) in available:
+                    continue
+                for n in reversed(range(len(self.plan))):
+                    tr = self.plan[n]
+                    if tr.src == unit and readable(n, ref):
+                        available[(unit, ref)] = (n, len(tr.get_refs))
+                        tr.extra_refs.append(ref)
+                        break
+                else:
+                    available[(unit, ref)] = (unit, len(direct.setdefault(unit, [])))
                     direct[unit].append(ref)
+        offsets: dict[int | str, int] = {}
+        offset = 0
+        for n, tr in enumerate(self.plan):
+            offsets[n], offset = offset, offset + len(tr.get_refs)
         for unit, refs in direct.items():
-            for k, ref in enumerate(refs):
-                available[(unit, ref)] = offset + k
-            offset += len(refs)
-        channels = self._sample_channels().items()
-        where = {key: np.array([available[(unit, r)] for r in refs], dtype=np.intp) for key, (unit, refs) in channels}
+            offsets[unit], offset = offset, offset + len(refs)
+        where = {
+            key: np.array([offsets[available[(unit, r)][0]] + available[(unit, r)][1] for r in refs], dtype=np.intp)
+            for key, (unit, refs) in self._sample_channels().items()
+        }
         return direct, where
 
     def sample(self) -> Sample:
         if self._fresh:  # right after an exchange: take what it read, read only the rest
             direct, where = self._sample_plan
             pool = np.concatenate(
-                [self._last_exchange[n] for n in range(len(self.plan))]
+                [self._last_read[n] for n in range(len(self.plan))]
                 + [self.units[unit].get(refs) for unit, refs in direct.items() if refs]
             )
             values = {key: pool.take(idx) for key, idx in where.items()}

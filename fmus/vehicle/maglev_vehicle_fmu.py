@@ -59,6 +59,9 @@ GEOMETRY_PARAMS: dict[str, tuple[str, str]] = {
 }
 
 INPUT_ARRAYS = ("voltage", "voltage_rate", "w_magnet", "wdot_magnet", "w_sensor", "wdot_sensor")
+CORE_INPUTS = frozenset(("w_magnet", "w_sensor"))  # inputs of vehicle_core
+RATE_INPUTS = frozenset(("voltage", "wdot_magnet", "wdot_sensor"))  # further inputs of vehicle_rates
+RATE_OUTPUTS = ("gap_rate", "force_rate")  # the outputs vehicle_rates adds to the core
 
 
 class MaglevVehicle(support.MaglevSlave):
@@ -76,6 +79,7 @@ class MaglevVehicle(support.MaglevSlave):
                 self._par[f"{name}[{i + 1}]"] = value
         self._par.update(speed=DEFAULT_SPEED_M_S, x_car0=DEFAULT_X_CAR0_M, max_substep=1e-3)
         self._params: model.VehicleParams | None = None
+        self._core: dict[str, Any] | None = None  # outputs that depend on the state and w only (cached)
         self._u = model.VehicleInputs()
         self._y = np.zeros(model.STATE_SIZE)
         self._register_parameters()
@@ -85,10 +89,19 @@ class MaglevVehicle(support.MaglevSlave):
     # --- variable registration and the hooks of support.MaglevSlave ---------------------------
     def parameters_changed(self) -> None:
         self._params = None  # derived matrices must be rebuilt
-        self._out = None
+        self._core = self._out = None
 
-    def inputs_changed(self) -> None:
-        self._out = None  # outputs have direct feedthrough from the inputs
+    def inputs_changed(self, keys: set[str] | None = None) -> None:
+        # docs/interface.md: w_magnet, w_sensor reach nearly every output (the cached core);
+        # wdot_* and voltage only gap_rate and force_rate; voltage_rate no output.
+        if keys is None or not keys.isdisjoint(CORE_INPUTS):
+            self._core = self._out = None
+        elif not keys.isdisjoint(RATE_INPUTS):
+            self._out = None
+
+    def exit_initialization_mode(self) -> None:
+        super().exit_initialization_mode()
+        self._core = None
 
     def _input_array(self, key: str) -> np.ndarray:
         return getattr(self._u, key)
@@ -146,10 +159,32 @@ class MaglevVehicle(support.MaglevSlave):
         return self._params
 
     def _outputs(self) -> dict[str, np.ndarray]:
-        """All outputs at the current time from the state and the current inputs (cached)."""
+        """All outputs at the current time from the state and the current inputs (cached in
+        two levels: the core, which only a new state or new ``w`` inputs invalidate, and the
+        rates on top of it, which a new ``wdot`` or voltage invalidates)."""
         if self._out is None:
-            self._out = vehicle_outputs(self._y, self._u, self._car_position(self._t), self.params())
+            p = self.params()
+            if self._core is None:
+                self._core = vehicle_core(self._y, self._u, self._car_position(self._t), p)
+            self._out = vehicle_rates(self._core, self._y, self._u, p)
         return self._out
+
+    def _flat_outputs(self) -> np.ndarray:
+        """The flat output vector: the core's part is concatenated once per core, the rates
+        are written into a copy of it."""
+        out = self._outputs()
+        flat = out.get("_flat")
+        if flat is None:
+            core = self._core
+            base = core.get("_flat")
+            if base is None:
+                zeros = {k: np.zeros(self._flat_sizes[k]) for k in RATE_OUTPUTS}
+                base = core["_flat"] = self._concatenate_outputs({**core, **zeros})
+            flat = out["_flat"] = base.copy()
+            for key in RATE_OUTPUTS:
+                start, size = self._flat_offsets[key], self._flat_sizes[key]
+                flat[start : start + size] = out[key]
+        return flat
 
     def _car_position(self, t: float) -> float:
         return self._par["x_car0"] + self._par["speed"] * (t - self._t0)
@@ -165,8 +200,9 @@ class MaglevVehicle(support.MaglevSlave):
         if not np.all(np.isfinite(y)):
             self.log_error(f"t = {current_time + step_size:.6f} s: vehicle state became non-finite; step rejected")
             return False
-        self._y, self._t, self._out = y, current_time + step_size, None
-        hit = int(self._outputs()["contact_magnet"])
+        self._y, self._t, self._core, self._out = y, current_time + step_size, None, None
+        # only the magnet gaps are needed here (the inputs usually change before any read)
+        hit = first_contact(p.fast.magnet_gap(y, self._u.w_magnet), p)
         if hit:
             j = (hit - 1) // 4 + 1
             self.log_error(
@@ -183,7 +219,7 @@ class MaglevVehicle(support.MaglevSlave):
     def _restore_arrays(self, arrays: dict[str, np.ndarray]) -> None:
         self._y = arrays.pop("y")
         self._u = model.VehicleInputs(**arrays)
-        self._out = None
+        self._core = self._out = None
 
     # --- interface metadata used by fmus/build.py -------------------------------------------
     def output_dependencies(self) -> dict[str, list[str]]:
@@ -219,27 +255,53 @@ def parameter_problems(par: dict[str, Any]) -> list[str]:
 
 def vehicle_outputs(y: np.ndarray, u: model.VehicleInputs, x_car_m: float, p: model.VehicleParams) -> dict[str, np.ndarray]:
     """Every FMU output from state ``y``, inputs ``u`` and car-centre position [m]."""
+    return vehicle_rates(vehicle_core(y, u, x_car_m, p), y, u, p)
+
+
+NO_SURFACE_RATE = np.zeros(N_CIR)
+
+
+def first_contact(magnet_gap: np.ndarray, p: model.VehicleParams) -> int:
+    """0, or the number of the first magnet on the rail (total gap <= 0)."""
+    contact = model.contact_magnets(magnet_gap, p)
+    return int(contact[0] + 1) if contact.size else 0
+
+
+def vehicle_core(y: np.ndarray, u: model.VehicleInputs, x_car_m: float, p: model.VehicleParams) -> dict[str, Any]:
+    """The outputs that depend on the state and ``w_magnet``, ``w_sensor`` only, and the
+    state parts of the rates (``_sensor_rate`` = H qdot, ``_magnet_rate`` = G qdot)."""
     m = p.matrices
-    r = p.fast.respond(y, u.w_magnet, u.w_sensor, u.wdot_sensor)  # = model.respond (tests)
+    # = model.respond (tests); with wdot_sensor = 0 its sensor_gap_rate is H qdot exactly
+    r = p.fast.respond(y, u.w_magnet, u.w_sensor, NO_SURFACE_RATE)
     q, qd, di = model.split_state(y)
-    didt = p.fast.current_rate(di, r.sensor_gap, r.sensor_gap_rate, u.voltage)
-    airgap_rate = m.magnet @ qd - u.wdot_magnet
-    contact = model.contact_magnets(r.magnet_gap, p)
     return {
         "force": r.force,
-        "force_rate": model.magnet_force_rate(di, didt, r.magnet_gap, airgap_rate, p),
         "x_magnet": x_car_m + m.magnet_x_m,
         "airgap": r.magnet_gap,
         "x_sensor": x_car_m + m.sensor_x_m,
         "gap": r.sensor_gap,
-        "gap_rate": r.sensor_gap_rate,
         "acc": r.sensor_acc,
         "current": di.copy(),
         "bogie_acc": r.qdd[2 : 2 + N_BOG],
         "carbody_acc": np.float64(r.qdd[0]),
         "carbody_pitch_acc": np.float64(r.qdd[1]),
-        "contact_magnet": np.int64(contact[0] + 1 if contact.size else 0),
+        "contact_magnet": np.int64(first_contact(r.magnet_gap, p)),
+        "_sensor_rate": r.sensor_gap_rate,
+        "_magnet_rate": m.magnet @ qd,
     }
+
+
+def vehicle_rates(core: dict[str, Any], y: np.ndarray, u: model.VehicleInputs, p: model.VehicleParams) -> dict[str, Any]:
+    """Every output: the core plus ``gap_rate`` and ``force_rate``, which also depend on
+    ``wdot_magnet``, ``wdot_sensor`` and ``voltage``."""
+    di = model.split_state(y)[2]
+    gap_rate = core["_sensor_rate"] - u.wdot_sensor
+    didt = p.fast.current_rate(di, core["gap"], gap_rate, u.voltage)
+    airgap_rate = core["_magnet_rate"] - u.wdot_magnet
+    force_rate = model.magnet_force_rate(di, didt, core["airgap"], airgap_rate, p)
+    out = {k: v for k, v in core.items() if k != "_flat"}
+    out.update(gap_rate=gap_rate, force_rate=force_rate)
+    return out
 
 
 def vehicle_dependencies(p: model.VehicleParams) -> dict[str, list[str]]:

@@ -344,6 +344,10 @@ class FastVehicle:
             sensor_acc=acc[N_DOF:],
         )
 
+    def magnet_gap(self, y: np.ndarray, w_magnet: np.ndarray) -> np.ndarray:
+        """The ``magnet_gap`` of :meth:`respond`, the same operations (bit for bit), nothing else."""
+        return (self.gap_map @ y[: 2 * N_DOF])[:N_MAGNETS] - w_magnet
+
     def current_rate(self, di: np.ndarray, gap: np.ndarray, gap_rate: np.ndarray, dv: np.ndarray) -> np.ndarray:
         """:func:`current_rate`."""
         i0, z0, L0 = self.i0, self.z0, self.L0
