@@ -95,7 +95,10 @@ def channel_parameter_problems(values: dict[str, float], time_constants: tuple[s
 
 def measurements(acc: np.ndarray, gap: np.ndarray) -> np.ndarray:
     """Stack the measured (acceleration, gap) of the channels into y of shape (channels, 2)."""
-    return np.stack((acc, gap), axis=-1)
+    y = np.empty((*np.shape(acc), 2))  # = np.stack((acc, gap), axis=-1), with less call overhead
+    y[..., 0] = acc
+    y[..., 1] = gap
+    return y
 
 
 def voltage(x: np.ndarray, y: np.ndarray, ss: StateSpace) -> np.ndarray:
@@ -264,8 +267,10 @@ class MaglevSlave(Fmi2Slave):
             raise ValueError(f"outputs {dict(self._flat_sizes)} do not match the arrays of _outputs()")
         return flat
 
-    def _flat_outputs(self) -> np.ndarray:
-        """Every registered real output at the current time as one vector (cached with ``_outputs()``)."""
+    def _flat_outputs(self, plan: np.ndarray | None = None) -> np.ndarray:
+        """Every registered real output at the current time as one vector (cached with
+        ``_outputs()``). ``plan``: the positions the caller reads (a subclass may compute
+        only those; here all are)."""
         out = self._outputs()
         flat = out.get("_flat")
         if flat is None:
@@ -279,7 +284,7 @@ class MaglevSlave(Fmi2Slave):
             plan = self._get_plans[key] = flat_plan(vrs, self._out_slot, self._flat_offsets)
         if plan is None:
             return super().get_real(vrs)
-        return self._flat_outputs().take(plan).tolist()
+        return self._flat_outputs(plan).take(plan).tolist()
 
     def set_real(self, vrs: list[int], values: list[float]) -> None:
         key = tuple(vrs)

@@ -257,8 +257,10 @@ class FmuUnit:
 
     # life cycle --------------------------------------------------------------------------
     def start(self, t0: float) -> None:
-        from fmpy.fmi2 import FMU2Slave
+        from fmpy.fmi1 import FMICallException
+        from fmpy.fmi2 import FMU2Slave, fmi2Discard
 
+        self._fmi_error, self._fmi_discard = FMICallException, fmi2Discard  # kept for the inner loop
         cs = self.md.coSimulation
         self.slave = FMU2Slave(
             guid=self.md.guid, unzipDirectory=self.unzipdir, modelIdentifier=cs.modelIdentifier, instanceName=self.name
@@ -277,15 +279,13 @@ class FmuUnit:
     def call(self, method: str, *args: Any, **kwargs: Any) -> Any:
         """Call an FMI function; a failure during set-up is a configuration error, later a
         run-time failure of the FMU."""
-        from fmpy.fmi1 import FMICallException
-
         if self._pending is not None:
             self._flush()
         if method != "fmi2GetReal":
             self._read = None
         try:
             return getattr(self.slave, method)(*args, **kwargs)
-        except FMICallException as exc:
+        except self._fmi_error as exc:
             self.failed = True
             message = f"{self.name} ({self.path.name}): {method} failed: {exc}"
             raise (FmuFailure(message) if self.running else CosimError(message)) from None
@@ -305,9 +305,9 @@ class FmuUnit:
     def refs(self, names: list[str]) -> list[int]:
         return [self.variables[n].valueReference for n in names]
 
-    def _buffers(self, refs: list[int]) -> tuple[Any, Any, np.ndarray]:
+    def _buffers(self, refs: list[int], key: tuple[int, ...] | None = None) -> tuple[Any, Any, np.ndarray]:
         """ctypes value-reference and value arrays for a list of references, made once."""
-        key = tuple(refs)
+        key = tuple(refs) if key is None else key
         buf = self._refs_cache.get(key)
         if buf is None:
             from fmpy.fmi2 import fmi2Real, fmi2ValueReference
@@ -324,7 +324,7 @@ class FmuUnit:
         key = tuple(refs)
         if self._read is not None and self._read[0] == key and self._pending is None:
             return self._read[1].copy()
-        vr, values, view = self._buffers(refs)
+        vr, values, view = self._buffers(refs, key)
         self.call("fmi2GetReal", self.slave.component, vr, len(refs), values)
         self._read = (key, view.copy())
         return view.copy()
@@ -358,16 +358,13 @@ class FmuUnit:
 
     def do_step(self, t: float, h: float) -> bool:
         """True if the step was taken; False if the FMU discarded it (e.g. contact)."""
-        from fmpy.fmi1 import FMICallException
-        from fmpy.fmi2 import fmi2Discard
-
         if self._pending is not None:
             self._flush()
         self._read = None
         try:
             self.slave.doStep(currentCommunicationPoint=t, communicationStepSize=h)
-        except FMICallException as exc:
-            if getattr(exc, "status", None) == fmi2Discard:
+        except self._fmi_error as exc:
+            if getattr(exc, "status", None) == self._fmi_discard:
                 return False
             self.failed = True
             raise FmuFailure(f"{self.name} ({self.path.name}): doStep at t = {t:.6f} s failed: {exc}") from None
@@ -537,6 +534,7 @@ class CoSimulation:
         self._girder_refs = g.refs(["deflection_mid", "moment_mid"])
         self._sample_plan = self._plan_sample()  # adds extra_refs to the plan
         self._batches = self._make_batches()
+        self._gs_schedule = self._make_gs_schedule()
         self._fresh = False  # True right after exchange(): its values are the current outputs
         self.t = 0.0
 
@@ -559,14 +557,15 @@ class CoSimulation:
         """Move values along the plan at the current time (the consistent point); returns
         what each transfer moved."""
         moved, read = {}, {}
+        units = self.units
         for n, (tr, get_refs, set_refs, n_moved, n_set) in enumerate(self._batches):
-            got = read[n] = self.units[tr.src].get(get_refs)  # values, rates, extras
+            got = read[n] = units[tr.src].get(get_refs)  # values, rates, extras
             if n_set > n_moved:  # rates, zeros for the held signals
                 values = np.zeros(n_set)
                 values[:n_moved] = got[:n_moved]
             else:
                 values = got[:n_set]
-            self.units[tr.dst].set(set_refs, values)
+            units[tr.dst].set(set_refs, values)
             moved[n] = got[: len(tr.src_refs)]
         self._last_exchange, self._last_read = moved, read
         self._fresh = True
@@ -652,23 +651,40 @@ class CoSimulation:
         # The outputs read after a unit's step are kept: its inputs do not change again in
         # this pass, so they are what it still outputs when a later unit takes them. The
         # last unit's inputs are set with defer=True: the exchange that follows sets them again.
-        stepped: list[str] = []
         ends: dict[int, np.ndarray] = {}
-        last = self.system.step_order[-1]
-        for name in self.system.step_order:
-            if not self.units[name].do_step(t, h):
+        for name, unit, takes, reads, defer in self._gs_schedule:
+            if not unit.do_step(t, h):
                 return name
-            stepped.append(name)
-            end = {}
-            for n, tr in enumerate(self.plan):
-                if tr.dst == name and tr.src in stepped[:-1]:
-                    self.units[name].set(tr.dst_refs, ends[n], defer=name == last)
-            for n, (tr, get_refs, _s, _m, _n) in enumerate(self._batches):
-                if tr.src == name and tr.dst not in stepped:
-                    # read what the next exchange reads (the unit may answer it without a call)
-                    end[n] = ends[n] = self.units[name].get(get_refs)[: len(tr.src_refs)]
-            self._set_secant_rates(start_values, end, h, None)
+            for n, dst_refs in takes:
+                unit.set(dst_refs, ends[n], defer=defer)
+            for n, get_refs, n_src, secant in reads:
+                # read what the next exchange reads (the unit may answer it without a call)
+                end = ends[n] = unit.get(get_refs)[:n_src]
+                if secant is not None:  # as _set_secant_rates
+                    dst, refs, rate_index = secant
+                    dst.set(refs, (end - start_values[n])[rate_index] / h)
         return None
+
+    def _make_gs_schedule(self) -> list[tuple[str, FmuUnit, list, list, bool]]:
+        """Per unit in step order, what the Gauss-Seidel pass does after its step: the inputs
+        it takes from units stepped before it (transfer, references), the outputs read for
+        the units still to step (transfer, references of the exchange's getReal, how many
+        are the transfer's values, and the secant-rate inputs they feed), and whether the
+        inputs may be deferred (the last unit: the exchange that follows sets them again)."""
+        order = self.system.step_order
+        schedule = []
+        for i, name in enumerate(order):
+            before = set(order[:i])
+            takes = [(n, tr.dst_refs) for n, tr in enumerate(self.plan) if tr.dst == name and tr.src in before]
+            reads = []
+            for n, (tr, get_refs, _set_refs, _n_moved, _n_set) in enumerate(self._batches):
+                if tr.src == name and tr.dst != name and tr.dst not in before:
+                    secant = None
+                    if tr.secant_dst_refs:
+                        secant = (self.units[tr.dst], tr.secant_dst_refs, np.array(tr.rate_index, dtype=np.intp))
+                    reads.append((n, get_refs, len(tr.src_refs), secant))
+            schedule.append((name, self.units[name], takes, reads, i == len(order) - 1))
+        return schedule
 
     # sampling --------------------------------------------------------------------------------
     def _sample_channels(self) -> dict[str, tuple[str, list[int]]]:

@@ -7,6 +7,8 @@ against the engine that integrates every span.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -15,7 +17,7 @@ from fmus.guideway import maglev_guideway_model as gw
 from fmus.vehicle import maglev_vehicle_model as veh
 from orchestrator.coupled import CoupledSystem
 from orchestrator.monolithic import run_monolithic
-from orchestrator.scenario import Scenario
+from orchestrator.scenario import Scenario, load_scenario
 
 RNG = np.random.default_rng(7)
 
@@ -227,3 +229,97 @@ def test_cosim_sample_reuses_exchanged_values_exactly(monkeypatch) -> None:
     ref = master.run_cosim(sc, progress=False)
     for key, data in ref.channels.items():
         assert np.array_equal(fast.channels[key], data), key
+
+
+def test_fast_magnet_gap_is_the_one_of_respond() -> None:
+    p = veh.VehicleParams()
+    for _ in range(20):
+        y, w = RNG.normal(size=veh.STATE_SIZE) * 1e-3, RNG.normal(size=16) * 1e-3
+        assert np.array_equal(p.fast.magnet_gap(y, w), p.fast.respond(y, w, np.zeros(8), np.zeros(8)).magnet_gap)
+
+
+def test_vehicle_fmu_partial_output_updates_match_a_full_evaluation() -> None:
+    """The vehicle FMU recomputes after a setReal only what the changed inputs reach (and,
+    for force_rate, only when it is read); every read must equal a fresh evaluation."""
+    from fmus.vehicle.maglev_vehicle_fmu import MaglevVehicle, vehicle_outputs
+
+    v = MaglevVehicle(instance_name="v")
+    v.setup_experiment(0.0)
+    v.exit_initialization_mode()
+    inputs = ("voltage", "w_magnet", "wdot_magnet", "w_sensor", "wdot_sensor", "voltage_rate")
+    refs = {k: [vr for vr, (key, _i) in v._in_slot.items() if key == k] for k in inputs}
+    outputs = list(v._out_slot)
+    some = [vr for vr, (key, _i) in v._out_slot.items() if key in ("acc", "gap", "gap_rate")]
+    for n in range(40):
+        groups = RNG.choice(list(refs), size=RNG.integers(1, 4), replace=False)
+        vrs = [vr for g in groups for vr in refs[g]]
+        values = RNG.normal(size=len(vrs)) * 1e-3
+        if n % 5 == 0:  # the values already set: nothing to recompute
+            values = [float(getattr(v._u, v._in_slot[vr][0])[v._in_slot[vr][1]]) for vr in vrs]
+        v.set_real(vrs, list(values))
+        got = v.get_real(some if n % 3 == 0 else outputs)
+        fresh = vehicle_outputs(v._y, v._u, v._car_position(v._t), v.params())
+        flat = v._concatenate_outputs(fresh)
+        expected = flat.take(v._get_plans[tuple(some if n % 3 == 0 else outputs)]).tolist()
+        assert got == expected
+        if n % 7 == 6:
+            v.do_step(v._t, 1e-3)
+
+
+def test_cosim_batched_exchange_matches_the_straightforward_one(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The master's batched exchange (one getReal/setReal per transfer, sampled outputs read
+    with it, outputs reused and sets deferred in the Gauss-Seidel pass) against the
+    straightforward one: every connection group moved on its own, every output re-read."""
+    from orchestrator import master
+
+    class Plain(master.CoSimulation):
+        def exchange(self) -> dict[int, np.ndarray]:
+            moved = {}
+            for n, tr in enumerate(self.plan):
+                src, dst = self.units[tr.src], self.units[tr.dst]
+                values = src.get(tr.src_refs)
+                dst.set(tr.dst_refs, values)
+                if tr.rate_src_refs:
+                    dst.set(tr.rate_dst_refs, src.get(tr.rate_src_refs))
+                elif tr.secant_dst_refs:
+                    dst.set(tr.secant_dst_refs, np.zeros(len(tr.secant_dst_refs)))
+                moved[n] = values
+            self._last_exchange = moved
+            self._fresh = False  # sample() reads every channel
+            return moved
+
+        def _pass(self, t: float, h: float, start_values: dict, first: bool) -> str | None:
+            if self.scheme != "gauss-seidel" or not first:
+                return super()._pass(t, h, start_values, first)
+            stepped: list[str] = []
+            for name in self.system.step_order:
+                if not self.units[name].do_step(t, h):
+                    return name
+                stepped.append(name)
+                end = {}
+                for tr in self.plan:
+                    if tr.dst == name and tr.src in stepped[:-1]:
+                        self.units[name].set(tr.dst_refs, self.units[tr.src].get(tr.src_refs))
+                for n, tr in enumerate(self.plan):
+                    if tr.src == name and tr.dst not in stepped:
+                        end[n] = self.units[name].get(tr.src_refs)
+                self._set_secant_rates(start_values, end, h, None)
+            return None
+
+    fast_get = master.FmuUnit.get
+
+    def uncached_get(self: master.FmuUnit, refs: list[int]) -> np.ndarray:
+        self._read = None  # every read goes to the FMU
+        return fast_get(self, refs)
+
+    sc = load_scenario(Path(__file__).resolve().parents[1] / "scenarios" / "quick_100m.toml")
+    sc = sc.with_values(run={"run_length_m": 15.0})
+    for kwargs in ({}, {"iterations": 1}, {"scheme": "jacobi"}):
+        fast = master.run_cosim(sc, progress=False, **kwargs)
+        with monkeypatch.context() as m:
+            m.setattr(master, "CoSimulation", Plain)
+            m.setattr(master.FmuUnit, "get", uncached_get)
+            plain = master.run_cosim(sc, progress=False, **kwargs)
+        assert np.array_equal(fast.time, plain.time)
+        for key, values in plain.channels.items():
+            assert rel(fast.channels[key], values) <= 1e-12, (kwargs, key)

@@ -80,6 +80,9 @@ class MaglevVehicle(support.MaglevSlave):
         self._par.update(speed=DEFAULT_SPEED_M_S, x_car0=DEFAULT_X_CAR0_M, max_substep=1e-3)
         self._params: model.VehicleParams | None = None
         self._core: dict[str, Any] | None = None  # outputs that depend on the state and w only (cached)
+        self._flat: np.ndarray | None = None  # flat outputs of the batched getReal: the core ...
+        self._flat_rates: set[str] = set()  # ... and those of RATE_OUTPUTS written into it
+        self._needs_force_rate: dict[int, bool] = {}  # getReal plan (id) -> does it read force_rate
         self._u = model.VehicleInputs()
         self._y = np.zeros(model.STATE_SIZE)
         self._register_parameters()
@@ -89,19 +92,28 @@ class MaglevVehicle(support.MaglevSlave):
     # --- variable registration and the hooks of support.MaglevSlave ---------------------------
     def parameters_changed(self) -> None:
         self._params = None  # derived matrices must be rebuilt
-        self._core = self._out = None
+        self._drop_outputs()
 
     def inputs_changed(self, keys: set[str] | None = None) -> None:
         # docs/interface.md: w_magnet, w_sensor reach nearly every output (the cached core);
         # wdot_* and voltage only gap_rate and force_rate; voltage_rate no output.
         if keys is None or not keys.isdisjoint(CORE_INPUTS):
-            self._core = self._out = None
+            self._drop_outputs()
         elif not keys.isdisjoint(RATE_INPUTS):
             self._out = None
+            if "wdot_sensor" in keys:
+                self._flat_rates.clear()  # gap_rate, and force_rate through the current rate
+            else:
+                self._flat_rates.discard("force_rate")
+
+    def _drop_outputs(self) -> None:
+        """Forget every cached output (new state, new w inputs, new parameters)."""
+        self._core = self._out = self._flat = None
+        self._flat_rates.clear()
 
     def exit_initialization_mode(self) -> None:
         super().exit_initialization_mode()
-        self._core = None
+        self._drop_outputs()
 
     def _input_array(self, key: str) -> np.ndarray:
         return getattr(self._u, key)
@@ -163,28 +175,43 @@ class MaglevVehicle(support.MaglevSlave):
         two levels: the core, which only a new state or new ``w`` inputs invalidate, and the
         rates on top of it, which a new ``wdot`` or voltage invalidates)."""
         if self._out is None:
-            p = self.params()
-            if self._core is None:
-                self._core = vehicle_core(self._y, self._u, self._car_position(self._t), p)
-            self._out = vehicle_rates(self._core, self._y, self._u, p)
+            self._out = vehicle_rates(self._core_outputs(), self._y, self._u, self.params())
         return self._out
 
-    def _flat_outputs(self) -> np.ndarray:
-        """The flat output vector: the core's part is concatenated once per core, the rates
-        are written into a copy of it."""
-        out = self._outputs()
-        flat = out.get("_flat")
-        if flat is None:
-            core = self._core
-            base = core.get("_flat")
-            if base is None:
-                zeros = {k: np.zeros(self._flat_sizes[k]) for k in RATE_OUTPUTS}
-                base = core["_flat"] = self._concatenate_outputs({**core, **zeros})
-            flat = out["_flat"] = base.copy()
-            for key in RATE_OUTPUTS:
-                start, size = self._flat_offsets[key], self._flat_sizes[key]
-                flat[start : start + size] = out[key]
+    def _core_outputs(self) -> dict[str, Any]:
+        if self._core is None:
+            self._core = vehicle_core(self._y, self._u, self._car_position(self._t), self.params())
+        return self._core
+
+    def _flat_outputs(self, plan: np.ndarray | None = None) -> np.ndarray:
+        """The flat output vector, valid at least at the positions ``plan`` (None: all):
+        the core's part is concatenated once per core, ``gap_rate`` is written into it when
+        missing, ``force_rate`` (the dearest rate) only when the plan reads it."""
+        core = self._core_outputs()
+        if self._flat is None:
+            zeros = {k: np.zeros(self._flat_sizes[k]) for k in RATE_OUTPUTS}
+            self._flat = self._concatenate_outputs({**core, **zeros})
+        flat, done = self._flat, self._flat_rates
+        if len(done) < len(RATE_OUTPUTS):
+            p = self.params()
+            gap_rate = vehicle_gap_rate(core, self._u)
+            if "gap_rate" not in done:
+                self._write_flat("gap_rate", gap_rate)
+            if "force_rate" not in done and (plan is None or self._reads_force_rate(plan)):
+                self._write_flat("force_rate", vehicle_force_rate(core, gap_rate, self._y, self._u, p))
         return flat
+
+    def _write_flat(self, key: str, values: np.ndarray) -> None:
+        start = self._flat_offsets[key]
+        self._flat[start : start + self._flat_sizes[key]] = values
+        self._flat_rates.add(key)
+
+    def _reads_force_rate(self, plan: np.ndarray) -> bool:
+        hit = self._needs_force_rate.get(id(plan))
+        if hit is None:
+            start = self._flat_offsets["force_rate"]
+            hit = self._needs_force_rate[id(plan)] = bool(np.any((plan >= start) & (plan < start + N_MAG)))
+        return hit
 
     def _car_position(self, t: float) -> float:
         return self._par["x_car0"] + self._par["speed"] * (t - self._t0)
@@ -200,7 +227,8 @@ class MaglevVehicle(support.MaglevSlave):
         if not np.all(np.isfinite(y)):
             self.log_error(f"t = {current_time + step_size:.6f} s: vehicle state became non-finite; step rejected")
             return False
-        self._y, self._t, self._core, self._out = y, current_time + step_size, None, None
+        self._y, self._t = y, current_time + step_size
+        self._drop_outputs()
         # only the magnet gaps are needed here (the inputs usually change before any read)
         hit = first_contact(p.fast.magnet_gap(y, self._u.w_magnet), p)
         if hit:
@@ -219,7 +247,7 @@ class MaglevVehicle(support.MaglevSlave):
     def _restore_arrays(self, arrays: dict[str, np.ndarray]) -> None:
         self._y = arrays.pop("y")
         self._u = model.VehicleInputs(**arrays)
-        self._core = self._out = None
+        self._drop_outputs()
 
     # --- interface metadata used by fmus/build.py -------------------------------------------
     def output_dependencies(self) -> dict[str, list[str]]:
@@ -294,14 +322,25 @@ def vehicle_core(y: np.ndarray, u: model.VehicleInputs, x_car_m: float, p: model
 def vehicle_rates(core: dict[str, Any], y: np.ndarray, u: model.VehicleInputs, p: model.VehicleParams) -> dict[str, Any]:
     """Every output: the core plus ``gap_rate`` and ``force_rate``, which also depend on
     ``wdot_magnet``, ``wdot_sensor`` and ``voltage``."""
+    gap_rate = vehicle_gap_rate(core, u)
+    out = dict(core)
+    out.update(gap_rate=gap_rate, force_rate=vehicle_force_rate(core, gap_rate, y, u, p))
+    return out
+
+
+def vehicle_gap_rate(core: dict[str, Any], u: model.VehicleInputs) -> np.ndarray:
+    """``gap_rate``: the ``sensor_gap_rate`` of ``model.respond``, bit for bit."""
+    return core["_sensor_rate"] - u.wdot_sensor
+
+
+def vehicle_force_rate(
+    core: dict[str, Any], gap_rate: np.ndarray, y: np.ndarray, u: model.VehicleInputs, p: model.VehicleParams
+) -> np.ndarray:
+    """``force_rate`` (the chain rule of the magnet force, with the current rate)."""
     di = model.split_state(y)[2]
-    gap_rate = core["_sensor_rate"] - u.wdot_sensor
     didt = p.fast.current_rate(di, core["gap"], gap_rate, u.voltage)
     airgap_rate = core["_magnet_rate"] - u.wdot_magnet
-    force_rate = model.magnet_force_rate(di, didt, core["airgap"], airgap_rate, p)
-    out = {k: v for k, v in core.items() if k != "_flat"}
-    out.update(gap_rate=gap_rate, force_rate=force_rate)
-    return out
+    return model.magnet_force_rate(di, didt, core["airgap"], airgap_rate, p)
 
 
 def vehicle_dependencies(p: model.VehicleParams) -> dict[str, list[str]]:
