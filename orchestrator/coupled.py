@@ -106,18 +106,14 @@ class CoupledSystem:
         (16 magnets then 8 sensors), stacked along the times for an array."""
         t = np.asarray(t, dtype=float)
         x = (self.start_x_m + self.speed_m_s * t)[..., None] + self._offsets
-        zr, dzr = self.irregularity(x)
-        p = self.guideway
-        if not p.modes_active:
+        lo, phi, dphi, zr, dzr = gw.point_geometry(x, self._width, self._n_active, self.guideway, self.irregularity)
+        if lo is None:
             return None, None, None, zr, dzr
         if t.ndim == 0:
-            lo = gw.window_start(float(x.min()), self._width, p)
             index = self._active_index(lo)
         else:
-            lo = gw.window_start(x.min(axis=-1), self._width, p)
             index = np.array([self._active_index(int(v)) for v in lo.ravel()]).reshape(*t.shape, -1)
-        shapes = gw.active_shapes(x, lo, self._n_active, self._width, p)
-        return index, shapes.phi, shapes.dphi, zr, dzr
+        return index, phi, dphi, zr, dzr
 
     def prepare_geometry(self, times: np.ndarray) -> None:
         """Compute the geometry at ``times`` at once (vectorised) for :meth:`evaluate` to look

@@ -323,3 +323,53 @@ def test_cosim_batched_exchange_matches_the_straightforward_one(monkeypatch: pyt
         assert np.array_equal(fast.time, plain.time)
         for key, values in plain.channels.items():
             assert rel(fast.channels[key], values) <= 1e-12, (kwargs, key)
+
+
+def test_guideway_fmu_geometry_cache_matches_the_direct_evaluation(fmu_scripts_in_process) -> None:
+    """The guideway FMU's block cache of the time-only geometry (steps and outputs computed
+    for many upcoming times at once) gives the numbers of the direct evaluation, for steps
+    at multiples of h, running sums, another step size, sub-steps and a state rollback."""
+    from fmus.guideway import maglev_guideway_fmu as gfmu
+
+    par = {"n_spans": 4, "monitor_span": 3, "x_car0": -8.0, "speed": 90.0}
+    units = []
+    for name in ("cached", "direct"):
+        unit = gfmu.MaglevGuideway(instance_name=name)
+        unit._par.update(par)
+        unit.setup_experiment(0.0)
+        unit.exit_initialization_mode()
+        units.append(unit)
+    cached, direct = units
+    direct.setup().cache.enabled = False
+    force_refs = [v.value_reference for v in cached.vars.values() if v.causality.name == "input"]
+    outputs = [v.value_reference for v in cached.vars.values() if v.causality.name == "output" and type(v).__name__ == "Real"]
+    rng = np.random.default_rng(7)
+
+    def run(times: list[float], h: float, snapshot_at: int | None = None) -> None:
+        for i, t in enumerate(times):
+            values = (1e5 + rng.normal(size=len(force_refs)) * 1e3).tolist()
+            for unit in units:
+                unit.set_real(force_refs, values)
+            got = [np.array(u.get_real(outputs)) for u in units]
+            assert rel(got[0], got[1]) < 1e-12
+            if i == snapshot_at:
+                states = [u._get_fmu_state() for u in units]
+            for unit in units:
+                assert unit.do_step(t, h)
+            assert rel(cached._q, direct._q) < 1e-12 and rel(cached._qd, direct._qd) < 1e-12
+        if snapshot_at is not None:  # roll back and step again: the cache still serves the same numbers
+            for unit, state in zip(units, states):
+                unit._set_fmu_state(unit._fmu_state_from_bytes(unit._fmu_state_to_bytes(state)))
+            run(times[snapshot_at:], h)
+
+    h = 1e-3
+    run([k * h for k in range(600)], h, snapshot_at=550)  # crosses supports; a block, then a rollback
+    assert len(cached.setup().cache._steps) > 1  # the cache was used
+    t = 0.6
+    sums = []
+    for _ in range(40):
+        sums.append(t)
+        t += 2.5e-3
+    run(sums, 2.5e-3)  # running sums of another step size (3 sub-steps of max_substep)
+    run([t + k * 7e-4 for k in range(5)], 7e-4)
+    assert rel(cached._q, direct._q) < 1e-12 and np.any(cached._q[2] != 0)

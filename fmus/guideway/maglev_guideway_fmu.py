@@ -140,7 +140,8 @@ class MaglevGuideway(support.MaglevSlave):
     def _outputs(self) -> dict[str, np.ndarray]:
         if self._out is None:
             s = self.setup()
-            self._out = guideway_outputs(self._q, self._qd, s.car_position(self._t - self._t0), s)
+            geometry = s.cache.output(self._t, self._t0)
+            self._out = guideway_outputs(self._q, self._qd, s.car_position(self._t - self._t0), s, geometry)
         return self._out
 
     def _parameter_problems(self) -> list[str]:
@@ -155,7 +156,8 @@ class MaglevGuideway(support.MaglevSlave):
         s = self.setup()
         n = support.substeps(step_size, s.max_substep_s)
         x0 = s.car_position(current_time - self._t0) + s.magnet_rel_m
-        q, qd = model.advance(self._q, self._qd, x0, s.speed_m_s, self._force, self._force_rate, step_size, s.params, n)
+        geometry = s.cache.step(current_time, step_size, n, self._t0)
+        q, qd = model.advance(self._q, self._qd, x0, s.speed_m_s, self._force, self._force_rate, step_size, s.params, n, geometry)
         if not (np.all(np.isfinite(q)) and np.all(np.isfinite(qd))):
             self.log_error(f"t = {current_time + step_size:.6f} s: girder state became non-finite; step rejected")
             return False
@@ -167,7 +169,12 @@ class MaglevGuideway(support.MaglevSlave):
         return {"q": self._q, "qd": self._qd, "force": self._force, "force_rate": self._force_rate}
 
     def _restore_arrays(self, arrays: dict[str, np.ndarray]) -> None:
-        self._setup, self._out = None, None  # rebuilt (and the state shape checked) on first use
+        # The setup (and its geometry cache, which is keyed by time and start time, so it stays
+        # valid) is kept unless the snapshot brought other parameters (parameters_changed
+        # dropped it then) or another state shape (rebuilt, and the shape checked, on first use).
+        self._out = None
+        if self._setup is not None and np.shape(arrays["q"]) != self._setup.params.state_shape:
+            self._setup = None
         self._q, self._qd = arrays["q"], arrays["qd"]
         self._force, self._force_rate = arrays["force"], arrays["force_rate"]
 
@@ -189,10 +196,87 @@ class GuidewaySetup:
         self.max_substep_s = float(par["max_substep"])
         self.magnet_rel_m = np.array([par[f"x_magnet_rel[{i + 1}]"] for i in range(N_LOADS)], dtype=float)
         self.sensor_rel_m = np.array([par[f"x_sensor_rel[{i + 1}]"] for i in range(N_POINTS)], dtype=float)
+        self.cache = GeometryCache(self)
 
     def car_position(self, elapsed_s: float) -> float:
         """Car-centre track position [m] after ``elapsed_s`` from the start time."""
         return self.x_car0_m + self.speed_m_s * elapsed_s
+
+
+GEOMETRY_BLOCK = 500  # steps whose time-only geometry the FMU computes at once
+
+
+class GeometryCache:
+    """The time-only geometry of upcoming steps and outputs, computed for a block at once.
+
+    The points move at constant speed, so from a ``doStep(t, h)`` that is not in the block
+    the cache predicts the next ``GEOMETRY_BLOCK`` steps (the master's times ``k h`` when ``t``
+    is such a multiple, else the running sum ``t + h + h ...``) and computes, vectorised, the
+    :class:`model.StepGeometryBlock` of those steps and the :func:`model.point_geometry` of
+    the 24 points at their end times (where the outputs are read). Entries are looked up by
+    exact time, step size, sub-step count and start time, and are the numbers the uncached
+    path computes for that time (tests compare both), so a miss only costs time: the step
+    is computed by itself. Derived data, not state: it is not part of an FMU state, and
+    what it holds does not depend on which steps ran before. A block whose prediction failed
+    (another step size, a restart elsewhere) makes the next one smaller (down to one step);
+    one that was used to its end makes the next one larger again.
+    """
+
+    def __init__(self, setup: GuidewaySetup) -> None:
+        self.setup = setup
+        self.enabled = True
+        self.size = GEOMETRY_BLOCK
+        self._key: tuple[float, int, float] | None = None  # (step size, sub-steps, start time)
+        self._steps: dict[float, int] = {}
+        self._outputs: dict[float, int] = {}
+        self._next: float | None = None  # the time right after the block
+        self._step_block: model.StepGeometryBlock | None = None
+        self._out_block: model.PointGeometry | None = None
+
+    def clear(self) -> None:
+        self._key, self._steps, self._outputs, self._next = None, {}, {}, None
+
+    def step(self, t: float, h: float, n: int, t0: float) -> model.StepGeometry | None:
+        """The geometry of ``advance`` for the step from ``t`` (None: compute it directly)."""
+        s = self.setup
+        if not (self.enabled and s.params.modes_active):
+            return None
+        k = self._steps.get(t) if self._key == (h, n, t0) else None
+        if k is None:
+            if self._key is not None:  # the first block is a full one
+                continued = self._key == (h, n, t0) and t == self._next
+                self.size = min(GEOMETRY_BLOCK, 2 * self.size) if continued else 1
+            self._build(t, h, n, t0)
+            k = 0
+        return self._step_block[k]  # type: ignore[index]
+
+    def output(self, t: float, t0: float) -> model.PointGeometry | None:
+        """The geometry of the outputs at time ``t`` (None: compute it directly)."""
+        k = self._outputs.get(t) if self._key is not None and self._key[2] == t0 else None
+        if k is None or self._out_block is None:
+            return None
+        g = self._out_block
+        return model.PointGeometry(int(g.lo[k]), g.phi[k], g.dphi[k], g.zr[k], g.dzr[k])  # type: ignore[index]
+
+    def _build(self, t: float, h: float, n: int, t0: float) -> None:
+        s, p = self.setup, self.setup.params
+        k0 = round(t / h)
+        if k0 * h == t:  # the master's times are multiples of the step (the usual case)
+            times = np.arange(k0, k0 + self.size + 1) * h
+        else:
+            times = np.cumsum(np.r_[t, np.full(self.size, h)])
+        self._next, times = float(times[-1]), times[:-1]  # the step after the block, if it continues
+        ends = times + h  # where the FMU's outputs are read after each step
+        x_car = s.x_car0_m + s.speed_m_s * (times - t0)  # car_position, vectorised
+        self._step_block = model.StepGeometryBlock(x_car[:, None] + s.magnet_rel_m, s.speed_m_s, h, p, n)
+        x = (s.x_car0_m + s.speed_m_s * (ends - t0))[:, None] + np.concatenate((s.magnet_rel_m, s.sensor_rel_m))
+        ext = x.max(axis=-1) - x.min(axis=-1)
+        width = model.window_width(float(ext[0]), p)
+        widths = np.minimum(p.n_spans, np.floor(ext / p.span_length_m) + 2)
+        self._out_block = model.point_geometry(x, width, width, p, s.irregularity)
+        self._key = (h, n, t0)
+        self._steps = {float(v): k for k, v in enumerate(times)}
+        self._outputs = {float(v): k for k, v in enumerate(ends) if widths[k] == width}
 
 
 def build_params(par: dict[str, Any]) -> model.GuidewayParams:
@@ -257,16 +341,22 @@ def build_setup(par: dict[str, Any], profile_dir: Path) -> GuidewaySetup:
     return GuidewaySetup(par, params, irregularity)  # type: ignore[arg-type]
 
 
-def guideway_outputs(q: np.ndarray, qd: np.ndarray, x_car_m: float, s: GuidewaySetup) -> dict[str, np.ndarray]:
-    """Every FMU output from the modal state at car-centre position ``x_car_m`` [m]."""
+def guideway_outputs(
+    q: np.ndarray, qd: np.ndarray, x_car_m: float, s: GuidewaySetup, geometry: model.PointGeometry | None = None
+) -> dict[str, np.ndarray]:
+    """Every FMU output from the modal state at car-centre position ``x_car_m`` [m].
+
+    ``geometry``: the points' :func:`model.point_geometry` there, if it was computed
+    beforehand (``GeometryCache``)."""
     x = x_car_m + np.concatenate((s.magnet_rel_m, s.sensor_rel_m))
     p = s.params
     if p.modes_active:  # model.surface on the spans under the points (the same numbers: tests)
-        x_min = float(x.min())
-        width = model.window_width(float(x.max()) - x_min, p)
-        lo = model.window_start(x_min, width, p)
-        shapes = model.active_shapes(x, lo, width, width, p)
-        zr, dzr = s.irregularity(x)
+        if geometry is None:
+            width = model.window_width(float(x.max()) - float(x.min()), p)
+            geometry = model.point_geometry(x, width, width, p, s.irregularity)
+        lo, phi, dphi, zr, dzr = geometry
+        width = phi.shape[-1] // p.modes_active
+        shapes = model.ActiveShapes(phi, dphi)
         surf = model.active_surface(shapes, q[lo : lo + width].ravel(), qd[lo : lo + width].ravel(), s.speed_m_s, zr, dzr)
     else:
         surf = model.surface(model.modal_points(x, p), x, q, qd, s.speed_m_s, s.irregularity)

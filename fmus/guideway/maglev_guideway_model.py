@@ -256,6 +256,46 @@ def active_shapes(x: np.ndarray, lo: int | np.ndarray, n_active: int, width: int
     return ActiveShapes(*out)
 
 
+class PointGeometry(NamedTuple):
+    """Time-only geometry of moving points (:func:`point_geometry`); the shapes are None on a
+    rigid guideway, the irregularity None when it was not asked for."""
+
+    lo: np.ndarray | int | None  # (...,) first span of the window of each time
+    phi: np.ndarray | None  # (..., P, n_active*N) active mode shapes
+    dphi: np.ndarray | None  # (..., P, n_active*N) their slopes
+    zr: np.ndarray | None  # (..., P) irregularity [m]
+    dzr: np.ndarray | None  # (..., P) its slope [-]
+
+
+def point_geometry(
+    x: np.ndarray,
+    width: int,
+    n_active: int,
+    p: GuidewayParams,
+    irregularity: Irregularity | None = None,
+    lo: int | np.ndarray | None = None,
+) -> PointGeometry:
+    """Everything about points at positions ``x`` (..., P) [m] that depends on where they are
+    alone: the window of ``width`` spans (first span ``lo``; by default the window that holds
+    the points, ``window_start`` of their rearmost position along the last axis), their
+    :func:`active_shapes` over ``n_active`` spans and the irregularity ``(z_r, dz_r/dx)``.
+
+    Vectorised over the leading axes of ``x``: the monolithic engine
+    (``CoupledSystem.geometry``) and the guideway FMU (its ``GeometryCache``) compute it for a
+    block of upcoming times at once, since the points move at constant speed.
+    """
+    x = np.asarray(x, dtype=float)
+    zr = dzr = None
+    if irregularity is not None:
+        zr, dzr = irregularity(x)
+    if not p.modes_active:
+        return PointGeometry(None, None, None, zr, dzr)
+    if lo is None:
+        lo = window_start(float(x.min()) if x.ndim == 1 else x.min(axis=-1), width, p)
+    shapes = active_shapes(x, lo, n_active, width, p)
+    return PointGeometry(lo, shapes.phi, shapes.dphi, zr, dzr)
+
+
 def active_surface(
     shapes: ActiveShapes, q: np.ndarray, qd: np.ndarray, speed_m_s: float, zr: np.ndarray, dzr: np.ndarray
 ) -> Surface:
@@ -464,6 +504,63 @@ def surface(
     return Surface(vg + zr, vgd + speed_m_s * dzr, vg)
 
 
+class StepGeometry(NamedTuple):
+    """Time-only geometry of one :func:`advance` step: the spans it integrates, the stage
+    times of its sub-steps and the loads' active shapes there."""
+
+    spans: np.ndarray  # (A,) active spans: the window that holds the points, then the monitored one
+    tau: np.ndarray  # (n, 3) stage times 0, h/2, h of every sub-step, from the step's start [s]
+    phi: np.ndarray  # (n, 3, P, A*N)
+
+
+class StepGeometryBlock:
+    """:class:`StepGeometry` of ``K`` steps of the same size at once (vectorised).
+
+    ``x0`` (K, P): the points at the start of each step [m]. ``block[k]`` is the geometry of
+    step ``k``, the same numbers as :func:`step_geometry` of that step (its shapes are
+    computed over one span more, which only adds zero columns, dropped here).
+    """
+
+    def __init__(self, x0: np.ndarray, speed_m_s: float, dt: float, p: GuidewayParams, n_substeps: int = 1) -> None:
+        x0 = np.asarray(x0, dtype=float)
+        self.params = p
+        h = dt / n_substeps
+        x_min, x_max = x0.min(axis=-1), x0.max(axis=-1)
+        # window_width and window_start of every step, as advance computes them one at a time
+        ext = x_max - x_min + abs(speed_m_s) * dt
+        widths = np.minimum(p.n_spans, np.floor(ext / p.span_length_m) + 2).astype(int)
+        self.width = width = int(widths[0])
+        self.same_width = widths == width  # False: that step's window is computed by itself
+        self.lo = window_start(np.minimum(x_min, x_min + speed_m_s * dt), width, p)
+        self.tau = np.arange(n_substeps)[:, None] * h + np.array([0.0, 0.5 * h, h])
+        x = x0[:, None, None, :] + speed_m_s * self.tau[..., None]  # (K, n, 3, P)
+        self._x0, self._speed, self._dt, self._n = x0, speed_m_s, dt, n_substeps
+        n_active = min(width + 1, p.n_spans)
+        self.phi = point_geometry(x, width, n_active, p, lo=self.lo[:, None, None]).phi
+        self._spans: dict[int, np.ndarray] = {}
+
+    def __len__(self) -> int:
+        return len(self.lo)
+
+    def __getitem__(self, k: int) -> StepGeometry:
+        if not self.same_width[k]:
+            return StepGeometryBlock(self._x0[k : k + 1], self._speed, self._dt, self.params, self._n)[0]
+        lo = int(self.lo[k])
+        spans = self._spans.get(lo)
+        if spans is None:
+            spans = self._spans[lo] = active_spans(lo, self.width, self.params)
+        phi = self.phi[k]
+        m = len(spans) * self.params.modes_active
+        if phi.shape[-1] != m:
+            phi = np.ascontiguousarray(phi[..., :m])
+        return StepGeometry(spans, self.tau, phi)
+
+
+def step_geometry(x0: np.ndarray, speed_m_s: float, dt: float, p: GuidewayParams, n_substeps: int = 1) -> StepGeometry:
+    """:class:`StepGeometry` of one :func:`advance` step from points at ``x0`` (P,) [m]."""
+    return StepGeometryBlock(np.asarray(x0, dtype=float)[None], speed_m_s, dt, p, n_substeps)[0]
+
+
 def advance(
     q: np.ndarray,
     qd: np.ndarray,
@@ -474,11 +571,14 @@ def advance(
     dt: float,
     p: GuidewayParams,
     n_substeps: int = 1,
+    geometry: StepGeometry | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Integrate the modal equations over ``dt`` [s] with RK4 sub-steps.
 
     Loads ``force + force_rate*tau`` [N] move with the points, which start at ``x0`` [m]
-    and travel at ``speed_m_s``. Returns new ``(q, qd)``.
+    and travel at ``speed_m_s``. Returns new ``(q, qd)``. ``geometry``: the step's
+    :func:`step_geometry` if it was computed beforehand (the guideway FMU computes it for a
+    block of steps, :class:`StepGeometryBlock`).
 
     Only the active spans are integrated (the window that holds the points during the step,
     and the monitored span): the others are returned unchanged, which is exact for spans
@@ -489,14 +589,10 @@ def advance(
     if not p.modes_active:
         return q.copy(), qd.copy()
     h = dt / n_substeps
-    x0 = np.asarray(x0, dtype=float)
-    x_min = float(x0.min())
-    width = window_width(float(x0.max()) - x_min + abs(speed_m_s) * dt, p)
-    lo = window_start(min(x_min, x_min + speed_m_s * dt), width, p)
-    spans = active_spans(lo, width, p)
+    if geometry is None:
+        geometry = step_geometry(x0, speed_m_s, dt, p, n_substeps)
+    spans, tau, phi = geometry
     shape = (len(spans), p.modes_active)
-    tau = np.arange(n_substeps)[:, None] * h + np.array([0.0, 0.5 * h, h])  # stage times of every sub-step
-    phi = active_shapes(x0 + speed_m_s * tau[..., None], lo, len(spans), width, p).phi  # (n, 3, P, A*N)
 
     def rhs(qq: np.ndarray, vv: np.ndarray, n: int, stage: int) -> tuple[np.ndarray, np.ndarray]:
         load = active_modal_force(phi[n, stage], force + force_rate * tau[n, stage]).reshape(shape)
