@@ -523,7 +523,7 @@ def test_fmus_run_without_the_project_installed(fmus: dict[str, Path], tmp_path:
         text=True,
         timeout=120,
     )
-    assert proc.returncode == 0, proc.stderr
+    assert proc.returncode == 0, f"exit {proc.returncode}\nstdout: {proc.stdout[-2000:]}\nstderr: {proc.stderr[-3000:]}"
     assert "3 FMUs ran" in proc.stdout
 
 
