@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import csv
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -598,14 +599,7 @@ def advance(
         load = active_modal_force(phi[n, stage], force + force_rate * tau[n, stage]).reshape(shape)
         return vv, modal_acceleration(qq, vv, load, p)
 
-    qa, qda = q[spans], qd[spans]
-    for n in range(n_substeps):
-        a1, b1 = rhs(qa, qda, n, 0)
-        a2, b2 = rhs(qa + 0.5 * h * a1, qda + 0.5 * h * b1, n, 1)
-        a3, b3 = rhs(qa + 0.5 * h * a2, qda + 0.5 * h * b2, n, 1)
-        a4, b4 = rhs(qa + h * a3, qda + h * b3, n, 2)
-        qa = qa + (h / 6.0) * (a1 + 2 * a2 + 2 * a3 + a4)
-        qda = qda + (h / 6.0) * (b1 + 2 * b2 + 2 * b3 + b4)
+    qa, qda = rk4_pair_substeps(rhs, q[spans], qd[spans], h, n_substeps)
     q, qd = q.copy(), qd.copy()
     q[spans], qd[spans] = qa, qda
     return q, qd
@@ -627,18 +621,32 @@ def advance_reference(
         return q.copy(), qd.copy()
     h = dt / n_substeps
 
-    def rhs(qq: np.ndarray, vv: np.ndarray, tau: float) -> tuple[np.ndarray, np.ndarray]:
+    def rhs(qq: np.ndarray, vv: np.ndarray, n: int, stage: int) -> tuple[np.ndarray, np.ndarray]:
+        tau = n * h + (0.0, 0.5 * h, h)[stage]
         pts = modal_points(x0 + speed_m_s * tau, p)
         load = modal_force(pts, force + force_rate * tau, p)
         return vv, modal_acceleration(qq, vv, load, p)
 
-    q, qd = q.copy(), qd.copy()
+    return rk4_pair_substeps(rhs, q.copy(), qd.copy(), h, n_substeps)
+
+
+def rk4_pair_substeps(
+    rhs: Callable[[np.ndarray, np.ndarray, int, int], tuple[np.ndarray, np.ndarray]],
+    q: np.ndarray,
+    qd: np.ndarray,
+    h: float,
+    n_substeps: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``n_substeps`` classical RK4 steps of ``h`` [s] for the modal pair ``(q, qd)``.
+
+    ``rhs(q, qd, n, stage)`` returns ``(q', qd')`` in sub-step ``n`` at its start
+    (stage 0), middle (1) or end (2), so a caller can look up precomputed geometry.
+    """
     for n in range(n_substeps):
-        tau = n * h
-        a1, b1 = rhs(q, qd, tau)
-        a2, b2 = rhs(q + 0.5 * h * a1, qd + 0.5 * h * b1, tau + 0.5 * h)
-        a3, b3 = rhs(q + 0.5 * h * a2, qd + 0.5 * h * b2, tau + 0.5 * h)
-        a4, b4 = rhs(q + h * a3, qd + h * b3, tau + h)
+        a1, b1 = rhs(q, qd, n, 0)
+        a2, b2 = rhs(q + 0.5 * h * a1, qd + 0.5 * h * b1, n, 1)
+        a3, b3 = rhs(q + 0.5 * h * a2, qd + 0.5 * h * b2, n, 1)
+        a4, b4 = rhs(q + h * a3, qd + h * b3, n, 2)
         q = q + (h / 6.0) * (a1 + 2 * a2 + 2 * a3 + a4)
         qd = qd + (h / 6.0) * (b1 + 2 * b2 + 2 * b3 + b4)
     return q, qd

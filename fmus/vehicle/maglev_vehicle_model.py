@@ -21,6 +21,7 @@ With the constant-coefficient matrices ``S`` (spring deflections), ``G`` (magnet
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
 from typing import NamedTuple
@@ -386,6 +387,18 @@ class VehicleInputs:
     wdot_sensor: np.ndarray = field(default_factory=lambda: np.zeros(N_CIRCUITS))
 
 
+def rk4_substeps(rhs: Callable[[np.ndarray, float], np.ndarray], y: np.ndarray, h: float, n_substeps: int) -> np.ndarray:
+    """``n_substeps`` classical RK4 steps of ``h`` [s] for ``y' = rhs(y, tau)``, tau from 0."""
+    for n in range(n_substeps):
+        tau = n * h
+        k1 = rhs(y, tau)
+        k2 = rhs(y + 0.5 * h * k1, tau + 0.5 * h)
+        k3 = rhs(y + 0.5 * h * k2, tau + 0.5 * h)
+        k4 = rhs(y + h * k3, tau + h)
+        y = y + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return y
+
+
 def advance(y: np.ndarray, u: VehicleInputs, dt: float, p: VehicleParams, n_substeps: int = 1) -> np.ndarray:
     """Integrate the vehicle alone over ``dt`` [s] with RK4 sub-steps.
 
@@ -403,15 +416,7 @@ def advance(y: np.ndarray, u: VehicleInputs, dt: float, p: VehicleParams, n_subs
         fast.derivatives(yy, r, u.voltage + u.voltage_rate * tau, out)
         return out
 
-    y = np.array(y, dtype=float)
-    for n in range(n_substeps):
-        tau = n * h
-        k1 = rhs(y, tau)
-        k2 = rhs(y + 0.5 * h * k1, tau + 0.5 * h)
-        k3 = rhs(y + 0.5 * h * k2, tau + 0.5 * h)
-        k4 = rhs(y + h * k3, tau + h)
-        y = y + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-    return y
+    return rk4_substeps(rhs, np.array(y, dtype=float), h, n_substeps)
 
 
 def advance_reference(y: np.ndarray, u: VehicleInputs, dt: float, p: VehicleParams, n_substeps: int = 1) -> np.ndarray:
@@ -422,12 +427,4 @@ def advance_reference(y: np.ndarray, u: VehicleInputs, dt: float, p: VehiclePara
         r = respond(yy, u.w_magnet + u.wdot_magnet * tau, u.w_sensor + u.wdot_sensor * tau, u.wdot_sensor, p)
         return derivatives(yy, r, u.voltage + u.voltage_rate * tau, p)
 
-    y = np.array(y, dtype=float)
-    for n in range(n_substeps):
-        tau = n * h
-        k1 = rhs(y, tau)
-        k2 = rhs(y + 0.5 * h * k1, tau + 0.5 * h)
-        k3 = rhs(y + 0.5 * h * k2, tau + 0.5 * h)
-        k4 = rhs(y + h * k3, tau + h)
-        y = y + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-    return y
+    return rk4_substeps(rhs, np.array(y, dtype=float), h, n_substeps)
