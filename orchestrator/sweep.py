@@ -797,29 +797,29 @@ def run_stability(
 DEFAULT_STABILITY_FILE = Path("scenarios") / "sweeps" / "stability.toml"
 
 
-def cmd_sweep(args: Any) -> int:
-    from orchestrator.results import EXIT_ERROR, EXIT_OK
-
+def _run_from_args(args: Any, runner: Any) -> tuple[Sweep, list[dict[str, Any]]]:
+    """Load the sweep file named on the command line and run ``runner`` (run_sweep or
+    run_stability) on the executor the options ask for, shutting it down afterwards."""
     sweep = load_sweep(args.sweep)
     out = Path(args.out) if args.out else Path("results") / "sweeps" / sweep.name
     executor = make_executor(args.workers, args.scheduler)
     try:
-        summaries = run_sweep(sweep, out, engine=args.engine, executor=executor, progress=not args.quiet)
+        return sweep, runner(sweep, out, engine=args.engine, executor=executor, progress=not args.quiet)
     finally:
         executor.shutdown(wait=False, cancel_futures=True)
+
+
+def cmd_sweep(args: Any) -> int:
+    from orchestrator.results import EXIT_ERROR, EXIT_OK
+
+    _sweep, summaries = _run_from_args(args, run_sweep)
     return EXIT_ERROR if any(s.get("status") == "error" for s in summaries) else EXIT_OK
 
 
 def cmd_stability(args: Any) -> int:
     from orchestrator.results import EXIT_ERROR, EXIT_OK
 
-    sweep = load_sweep(args.sweep)
-    out = Path(args.out) if args.out else Path("results") / "sweeps" / sweep.name
-    executor = make_executor(args.workers, args.scheduler)
-    try:
-        rows = run_stability(sweep, out, engine=args.engine, executor=executor, progress=not args.quiet)
-    finally:
-        executor.shutdown(wait=False, cancel_futures=True)
+    sweep, rows = _run_from_args(args, run_stability)
     for row in rows:
         text = {k: v for k, v in row.items() if k in (*sweep.parameter_keys, "result", "last_stable", "first_diverged")}
         print("  ", text)
