@@ -10,9 +10,10 @@ import argparse
 import sys
 from pathlib import Path
 
+from fmus.vehicle.maglev_vehicle_model import EM_MODELS
 from orchestrator import engines
 from orchestrator.results import EXIT_BAD_INPUT, EXIT_DIVERGED, EXIT_ERROR, EXIT_OK, write_run_outputs
-from orchestrator.scenario import Scenario, ScenarioError, load_scenario
+from orchestrator.scenario import COSIM_SCHEMES, Scenario, ScenarioError, load_scenario
 
 DEFAULT_SCENARIO = Path("scenarios") / "fig7_kimm02_300kmh.toml"
 
@@ -32,8 +33,16 @@ def _load(path: str, em: str | None, args: argparse.Namespace | None = None) -> 
     return scenario
 
 
+def _add_scenario_options(parser: argparse.ArgumentParser, default_out: str) -> None:
+    """The scenario argument and the options that ``run`` and ``compare`` share."""
+    parser.add_argument("scenario", nargs="?", default=str(DEFAULT_SCENARIO), help="scenario TOML file")
+    parser.add_argument("--em", choices=list(EM_MODELS), help="override the scenario's magnet model")
+    parser.add_argument("--out", help=f"output folder (default {default_out})")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
 def _add_cosim_options(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--scheme", choices=["gauss-seidel", "jacobi", "jacobi-plain"], help="co-simulation coupling scheme")
+    parser.add_argument("--scheme", choices=list(COSIM_SCHEMES), help="co-simulation coupling scheme")
     parser.add_argument("--macro-step", type=float, help="co-simulation macro step [s] (default 0.001)")
     parser.add_argument("--iterations", type=int, help="corrector passes per macro step with state rollback (default 0)")
 
@@ -103,19 +112,13 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     run = sub.add_parser("run", help="run one scenario and write summary.json, timeseries.csv and timeseries.png")
-    run.add_argument("scenario", nargs="?", default=str(DEFAULT_SCENARIO), help="scenario TOML file")
+    _add_scenario_options(run, "results/<scenario name>")
     run.add_argument("--engine", help="cosim (default when available), monolithic or monolithic-adaptive")
-    run.add_argument("--em", choices=["linear", "nonlinear"], help="override the scenario's magnet model")
-    run.add_argument("--out", help="output folder (default results/<scenario name>)")
-    run.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_cosim_options(run)
     run.set_defaults(func=cmd_run)
 
     compare = sub.add_parser("compare", help="run co-simulation and monolithic engines; write compare.json and compare.png")
-    compare.add_argument("scenario", nargs="?", default=str(DEFAULT_SCENARIO), help="scenario TOML file")
-    compare.add_argument("--em", choices=["linear", "nonlinear"], help="override the scenario's magnet model")
-    compare.add_argument("--out", help="output folder (default results/<scenario name>_compare)")
-    compare.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_scenario_options(compare, "results/<scenario name>_compare")
     _add_cosim_options(compare)
     compare.set_defaults(func=cmd_compare)
 

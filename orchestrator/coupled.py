@@ -234,9 +234,6 @@ class CoupledSystem:
     def rhs(self, t: float, y: np.ndarray) -> np.ndarray:
         return self.evaluate(t, y)[0]
 
-    def rhs_reference(self, t: float, y: np.ndarray) -> np.ndarray:
-        return self.evaluate_reference(t, y)[0]
-
     def sample(self, y: np.ndarray, resp: veh.VehicleResponse, dv: np.ndarray, q: np.ndarray) -> Sample:
         _, _, di = veh.split_state(y[self.layout.vehicle])
         return Sample(

@@ -44,9 +44,9 @@ import numpy as np
 
 from orchestrator.coupled import Sample
 from orchestrator.results import Divergence, Recorder, RunResult, find_divergence
-from orchestrator.scenario import Scenario, ScenarioError
+from orchestrator.scenario import COSIM_SCHEMES, Scenario, ScenarioError
 
-SCHEMES = ("gauss-seidel", "jacobi", "jacobi-plain")
+SCHEMES = COSIM_SCHEMES
 N_MAGNETS, N_CIRCUITS, N_BOGIES = 16, 8, 4
 
 

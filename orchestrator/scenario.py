@@ -30,6 +30,7 @@ from fmus.guideway.maglev_guideway_model import (
 )
 from fmus.vehicle.maglev_vehicle_model import EM_MODELS, VehicleParams
 
+COSIM_SCHEMES = ("gauss-seidel", "jacobi", "jacobi-plain")  # coupling schemes of orchestrator.master
 NOMINAL_I0_PER_Z0 = 15.56 / 8.0  # A/mm: the paper keeps i0 proportional to z0 (Sec. 3.2)
 
 
@@ -91,12 +92,7 @@ SCHEMA: dict[str, dict[str, tuple[type | tuple[type, ...], Any, Check | None, st
     },
     "cosim": {
         "macro_step_s": (float, 0.001, lambda v: 0 < v <= 0.01, "a macro step in (0, 0.01] s"),
-        "scheme": (
-            str,
-            "gauss-seidel",
-            lambda v: v in ("gauss-seidel", "jacobi", "jacobi-plain"),
-            "'gauss-seidel', 'jacobi' or 'jacobi-plain'",
-        ),
+        "scheme": (str, "gauss-seidel", lambda v: v in COSIM_SCHEMES, f"one of {list(COSIM_SCHEMES)}"),
         "controller_fmu": (
             str,
             None,

@@ -826,22 +826,27 @@ def cmd_stability(args: Any) -> int:
     return EXIT_ERROR if any(r.get("result") == "error" for r in rows) else EXIT_OK
 
 
+def _add_run_options(parser: Any, workers_help: str, engine_help: str) -> None:
+    """Options that ``maglev sweep`` and ``maglev stability`` share."""
+    parser.add_argument("--workers", type=int, help=workers_help)
+    parser.add_argument("--scheduler", metavar="ADDRESS", help="run on a Dask distributed cluster (scheduler address)")
+    parser.add_argument("--out", help="output folder (default results/sweeps/<sweep name>)")
+    parser.add_argument("--engine", help=engine_help)
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
 def add_sweep_parser(sub: Any) -> None:
     """Register ``maglev sweep`` and ``maglev stability`` on the CLI's subparsers."""
     sweep = sub.add_parser("sweep", help="run a parametric sweep (grid of scenarios) on all cores, resumable")
     sweep.add_argument("sweep", help="sweep TOML file (e.g. scenarios/sweeps/fig9.toml)")
-    sweep.add_argument("--workers", type=int, help="parallel worker processes (default: all cores; 1 = in this process)")
-    sweep.add_argument("--scheduler", metavar="ADDRESS", help="run on a Dask distributed cluster (scheduler address)")
-    sweep.add_argument("--out", help="output folder (default results/sweeps/<sweep name>)")
-    sweep.add_argument("--engine", help="engine for every run (default: the sweep file's, else the default engine)")
-    sweep.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_run_options(
+        sweep,
+        "parallel worker processes (default: all cores; 1 = in this process)",
+        "engine for every run (default: the sweep file's, else the default engine)",
+    )
     sweep.set_defaults(func=cmd_sweep)
 
     stab = sub.add_parser("stability", help="bisect the speed at which each case first diverges (stability map)")
     stab.add_argument("sweep", nargs="?", default=str(DEFAULT_STABILITY_FILE), help="stability TOML file with [bisect]")
-    stab.add_argument("--workers", type=int, help="parallel worker processes (default: all cores)")
-    stab.add_argument("--scheduler", metavar="ADDRESS", help="run on a Dask distributed cluster (scheduler address)")
-    stab.add_argument("--out", help="output folder (default results/sweeps/<file name>)")
-    stab.add_argument("--engine", help="engine for every run")
-    stab.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_run_options(stab, "parallel worker processes (default: all cores)", "engine for every run")
     stab.set_defaults(func=cmd_stability)
