@@ -24,19 +24,83 @@ when called); nothing from the rest of the project.
 - Pure helpers: :func:`substeps`, the plans of the batched calls, and the linear channel
   algebra (:class:`StateSpace`, :func:`discretise`, :func:`advance`, ...) that the
   controller model modules import.
+- :func:`jit`: compiles the model modules' kernels with numba where numba is installed.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
+import os
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import asdict
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
 from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability, Real
 from pythonfmu.enums import Fmi2Status
+
+
+# --- optional compilation of the model kernels ---------------------------------------------------
+# The hot functions of the model modules (the kernels: right-hand sides and RK4 loops on small
+# arrays) are written so that they are valid numpy *and* valid numba: with numba installed they
+# are compiled (a small-array numpy call costs ~1 us of overhead, the compiled kernel a fraction
+# of it); without it, or with MAGLEV_JIT=0, the very same function runs as plain numpy. So an
+# FMU still runs where only numpy and scipy are installed, and there is one source either way.
+def _jit_wanted() -> bool:
+    if os.environ.get("MAGLEV_JIT", "1").strip().lower() in ("0", "false", "no", "off"):
+        return False
+    try:
+        import numba  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+JIT_ENABLED = _jit_wanted()
+
+
+def _source_digest(folder: Path) -> str:
+    """Digest of every Python file under ``folder``: the kernels of one module call those of
+    others, and numba checks only the calling function's own file for changes, so compiled
+    code is cached per version of all of them."""
+    h = hashlib.sha256()
+    for f in sorted(folder.rglob("*.py")):
+        h.update(f.name.encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def _configure_cache() -> bool:
+    """Point numba's cache at ``<user cache>/maglev-numba/<digest of the kernels' sources>``
+    unless NUMBA_CACHE_DIR is set; False if no writable place is found (then no caching)."""
+    import numba
+
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        return True
+    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "maglev-numba"
+    try:
+        folder = base / _source_digest(Path(__file__).resolve().parent)
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return False
+    numba.config.CACHE_DIR = str(folder)
+    return True
+
+
+_CACHE = _configure_cache() if JIT_ENABLED else False
+
+
+def jit(fn: Callable) -> Callable:
+    """``numba.njit(cache=True)`` when :data:`JIT_ENABLED`, else ``fn`` itself (plain numpy)."""
+    if not JIT_ENABLED:
+        return fn
+    import numba
+
+    return numba.njit(cache=_CACHE, error_model="numpy")(fn)
 
 
 # --- pure helpers ------------------------------------------------------------------------------

@@ -20,6 +20,7 @@ import numpy as np
 
 from fmus.controller import maglev_controller_model as ctl
 from fmus.guideway import maglev_guideway_model as gw
+from fmus.maglev_fmu_support import jit
 from fmus.vehicle import maglev_vehicle_model as veh
 from orchestrator.scenario import Scenario
 
@@ -48,6 +49,105 @@ class Sample(NamedTuple):
     moment_mid: float  # midspan bending moment of the monitored span [N m]
 
 
+# what coupled_rates writes into its ``response`` vector, in this order (name, size)
+RESPONSE_LAYOUT = (
+    ("acc", veh.N_DOF + veh.N_CIRCUITS),  # qdd (10) then the sensor accelerations H qdd (8)
+    ("force", veh.N_MAGNETS),
+    ("magnet_gap", veh.N_MAGNETS),
+    ("sensor_gap", veh.N_CIRCUITS),
+    ("sensor_gap_rate", veh.N_CIRCUITS),
+    ("voltage", ctl.N_CHANNELS),
+)
+_ENDS = np.cumsum([n for _, n in RESPONSE_LAYOUT])
+RESPONSE_SIZE = int(_ENDS[-1])
+_ACC, _FORCE, _GAP, _SGAP, _SRATE, _VOLT = (int(e) for e in _ENDS)  # end of each block
+
+
+@jit
+def coupled_rates(
+    y: np.ndarray,
+    index: np.ndarray,
+    phi: np.ndarray,
+    dphi: np.ndarray,
+    zr: np.ndarray,
+    dzr: np.ndarray,
+    speed_m_s: float,
+    girder: tuple,
+    vehicle: tuple,
+    controller: tuple,
+    dy: np.ndarray,
+    response: np.ndarray,
+) -> None:
+    """dy/dt of the whole system into ``dy`` and the responses (``RESPONSE_LAYOUT``) into
+    ``response``, from the unit kernels: guideway surface -> vehicle forces and
+    accelerations -> controller voltage -> current rates and modal loads.
+
+    ``girder = (has_modes, g0, n_g, damping, stiffness)``: whether the guideway has modes,
+    where its q block starts and its size, and ``2 xi omega``, ``omega^2`` of the active
+    modes ``index`` (positions in the q block); ``phi``, ``dphi`` (24, len(index)) their
+    shapes at the 16 magnets then 8 sensors, ``zr``, ``dzr`` (24,) the irregularity there.
+    ``vehicle``: ``FastVehicle.kernel``; ``controller``: ``tuple(ctl.fuse(...))``.
+    """
+    has_modes, g0, n_g, damping, stiffness = girder
+    n_mag, nv, nc = veh.N_MAGNETS, veh.STATE_SIZE, ctl.STATE_SIZE
+    yv = y[:nv]
+    if has_modes:
+        qa = y[g0 + index]
+        qda = y[g0 + n_g + index]
+        w, wdot, _vg = gw.surface_kernel(phi, dphi, qa, qda, speed_m_s, zr, dzr)
+    else:
+        w, wdot = zr.copy(), speed_m_s * dzr
+    acc, force, dz, gap, gap_rate = veh.response_kernel(yv, w[:n_mag], w[n_mag:], wdot[n_mag:], vehicle)
+    xc = np.ascontiguousarray(y[nv : nv + nc]).reshape((ctl.N_CHANNELS, ctl.N_ESTIMATOR))
+    both = ctl.rates_and_voltage(xc, acc[veh.N_DOF :], gap, controller)
+    dv = np.ascontiguousarray(both[:, ctl.N_ESTIMATOR])
+    dy[:] = 0.0
+    veh.derivatives_kernel(yv, acc, gap, gap_rate, dv, vehicle, dy[:nv])
+    dy[nv : nv + nc] = np.ascontiguousarray(both[:, : ctl.N_ESTIMATOR]).ravel()
+    if has_modes:
+        load = gw.active_modal_force(np.ascontiguousarray(phi[:n_mag]), force)
+        dy[g0 + index] = qda
+        dy[g0 + n_g + index] = gw.modal_rates(qa, qda, load, damping, stiffness)
+    response[:_ACC] = acc
+    response[_ACC:_FORCE] = force
+    response[_FORCE:_GAP] = dz
+    response[_GAP:_SGAP] = gap
+    response[_SGAP:_SRATE] = gap_rate
+    response[_SRATE:_VOLT] = dv
+
+
+@jit
+def rk4_kernel(
+    y: np.ndarray, h: float, k1: np.ndarray, middle: tuple, end: tuple, speed_m_s: float, girder: tuple, vehicle, controller
+) -> np.ndarray:
+    """The stages k2..k4 of a classical RK4 step of ``h`` [s] from ``y`` with its first
+    stage ``k1`` given, and the new state: :func:`coupled_rates` with the geometry
+    arguments ``middle`` (at t + h/2) and ``end`` (at t + h)."""
+    n = len(y)
+    response = np.empty(RESPONSE_SIZE)
+    k2, k3, k4 = np.empty(n), np.empty(n), np.empty(n)
+    i, phi, dphi, zr, dzr = middle
+    coupled_rates(y + 0.5 * h * k1, i, phi, dphi, zr, dzr, speed_m_s, girder, vehicle, controller, k2, response)
+    coupled_rates(y + 0.5 * h * k2, i, phi, dphi, zr, dzr, speed_m_s, girder, vehicle, controller, k3, response)
+    i, phi, dphi, zr, dzr = end
+    coupled_rates(y + h * k3, i, phi, dphi, zr, dzr, speed_m_s, girder, vehicle, controller, k4, response)
+    return y + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+def split_response(r: np.ndarray) -> tuple[veh.VehicleResponse, np.ndarray]:
+    """The vehicle response and the voltages (views) in a response vector (rows) of
+    :func:`coupled_rates` (``RESPONSE_LAYOUT``)."""
+    resp = veh.VehicleResponse(
+        qdd=r[..., : veh.N_DOF],
+        force=r[..., _ACC:_FORCE],
+        magnet_gap=r[..., _FORCE:_GAP],
+        sensor_gap=r[..., _GAP:_SGAP],
+        sensor_gap_rate=r[..., _SGAP:_SRATE],
+        sensor_acc=r[..., veh.N_DOF : _ACC],
+    )
+    return resp, r[..., _SRATE:_VOLT]
+
+
 class CoupledSystem:
     """Right-hand side of the whole system for the monolithic engine."""
 
@@ -74,14 +174,24 @@ class CoupledSystem:
         )
         # fast path (evaluate): the model modules' precomputed forms, and the active spans
         self._fast_vehicle = self.vehicle.fast
-        self._fused_controller = ctl.fuse(self.controller)
+        self._fused_controller = tuple(ctl.fuse(self.controller))
         p = self.guideway
         self._width = gw.window_width(float(self._offsets.max() - self._offsets.min()), p) if p.modes_active else 0
         # the window and one more span: the monitored one, or a neighbour when the monitored
         # span is inside the window (integrating any span is correct, it only costs)
         self._n_active = min(p.n_spans, self._width + 1) if p.modes_active else 0
         self._active_cache: dict[int, np.ndarray] = {}
-        self._geometry: dict[float, tuple] = {}  # time -> geometry (prepare_geometry)
+        # the girder argument of coupled_rates, and its stand-ins on a rigid guideway
+        n_active = self._n_active
+        self._girder = (
+            bool(n_active),
+            self.layout.girder_q.start,
+            n_g,
+            np.tile(p.modal_damping, n_active),
+            np.tile(p.modal_stiffness, n_active),
+        )
+        self._no_modes = (np.zeros(1, dtype=np.int64), np.zeros((len(self._offsets), 1)), np.zeros((len(self._offsets), 1)))
+        self._geometry: dict[float, tuple] = {}  # time -> (arrays, row) of prepare_geometry
 
     # --- time-only geometry of the fast path ---------------------------------------------
     def _active_index(self, lo: int) -> np.ndarray:
@@ -112,18 +222,24 @@ class CoupledSystem:
         if t.ndim == 0:
             index = self._active_index(lo)
         else:
-            index = np.array([self._active_index(int(v)) for v in lo.ravel()]).reshape(*t.shape, -1)
+            starts, where = np.unique(lo, return_inverse=True)
+            index = np.array([self._active_index(int(v)) for v in starts])[where.reshape(t.shape)]
         return index, phi, dphi, zr, dzr
 
-    def prepare_geometry(self, times: np.ndarray) -> None:
-        """Compute the geometry at ``times`` at once (vectorised) for :meth:`evaluate` to look
-        up; replaces what an earlier call prepared."""
+    def prepare_geometry(self, times: np.ndarray, keep: bool = False) -> None:
+        """Compute the geometry at ``times`` at once (vectorised) for :meth:`kernel_geometry`
+        to look up; replaces what an earlier call prepared, unless ``keep``."""
         times = np.asarray(times, dtype=float).ravel()
         index, phi, dphi, zr, dzr = self.geometry(times)
-        if index is None:
-            self._geometry = {float(t): (None, None, None, zr[i], dzr[i]) for i, t in enumerate(times)}
+        if index is None:  # a rigid guideway: the kernel's stand-ins for the shapes
+            k = len(times)
+            index, phi, dphi = (np.broadcast_to(a, (k, *a.shape)) for a in self._no_modes)
+        block = (index, phi, dphi, zr, dzr)
+        new = dict(zip(times.tolist(), zip([block] * len(times), range(len(times)))))
+        if keep:
+            self._geometry.update(new)
         else:
-            self._geometry = {float(t): (index[i], phi[i], dphi[i], zr[i], dzr[i]) for i, t in enumerate(times)}
+            self._geometry = new
 
     def initial_state(self) -> np.ndarray:
         """Static equilibrium on the rigid approach: every deviation is zero."""
@@ -136,44 +252,40 @@ class CoupledSystem:
         """``(dy/dt, vehicle response, voltages, girder q)`` at time ``t`` [s].
 
         The fast path of :meth:`evaluate_reference`: the same model functions in their
-        precomputed forms, on the active spans only (the window under the vehicle and the
-        monitored span; see ``maglev_guideway_model``). Spans ahead of the vehicle are at
-        rest, so their zero rates are exact; spans it has left get zero rates too, i.e. they
-        are held: their free vibration never acts on the vehicle again and is not an output.
+        precomputed forms (the compiled kernel :func:`coupled_rates`, see :meth:`rates`),
+        on the active spans only (the window under the vehicle and the monitored span; see
+        ``maglev_guideway_model``). Spans ahead of the vehicle are at rest, so their zero
+        rates are exact; spans it has left get zero rates too, i.e. they are held: their
+        free vibration never acts on the vehicle again and is not an output.
         """
-        geo = self._geometry.get(t)
-        if geo is None:
-            geo = self.geometry(t)
-        index, phi, dphi, zr, dzr = geo
-        L = self.layout
-        n_mag = veh.N_MAGNETS
-        v = self.speed_m_s
-        yv = y[L.vehicle]
-        xc = y[L.controller].reshape(ctl.N_CHANNELS, ctl.N_ESTIMATOR)
-        dy = np.zeros(len(y))
-        if index is not None:
-            g0, n_g = L.girder_q.start, L.girder_qd.start - L.girder_q.start
-            qa = y.take(g0 + index)
-            qda = y.take(g0 + n_g + index)
-            surf = gw.active_surface(gw.ActiveShapes(phi, dphi), qa, qda, v, zr, dzr)
-            w, wdot = surf.w, surf.wdot
-        else:
-            w, wdot = zr, v * dzr
-        fv = self._fast_vehicle
-        resp = fv.respond(yv, w[:n_mag], w[n_mag:], wdot[n_mag:])
-        both = ctl.rates_and_voltage(xc, resp.sensor_acc, resp.sensor_gap, self._fused_controller)
-        dv = both[:, -1]
-        fv.derivatives(yv, resp, dv, dy[L.vehicle])
-        dy[L.controller] = both[:, :-1].ravel()
-        if index is not None:
-            load = gw.active_modal_force(phi[:n_mag], resp.force)
-            n_modes = self.guideway.modes_active
-            shape = (len(index) // n_modes, n_modes)
-            dy[g0 + index] = qda
-            dy[g0 + n_g + index] = gw.modal_acceleration(
-                qa.reshape(shape), qda.reshape(shape), load.reshape(shape), self.guideway
-            ).ravel()
-        return dy, resp, dv, y[L.girder_q].reshape(self.guideway.state_shape)
+        dy, r = self.rates(t, y)
+        resp, dv = split_response(r)
+        return dy, resp, dv, y[self.layout.girder_q].reshape(self.guideway.state_shape)
+
+    def rates(self, t: float, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(dy/dt, response vector)`` at time ``t`` [s] (:func:`coupled_rates`)."""
+        dy = np.empty(len(y))
+        response = np.empty(RESPONSE_SIZE)
+        y = np.ascontiguousarray(y)  # a solver may pass a strided view (a column of its history)
+        coupled_rates(y, *self.kernel_geometry(t), *self.kernel_constants, dy, response)
+        return dy, response
+
+    def kernel_geometry(self, t: float) -> tuple:
+        """The geometry arguments of :func:`coupled_rates` at time ``t`` [s]: looked up if
+        :meth:`prepare_geometry` computed them, else computed now."""
+        found = self._geometry.get(t)
+        if found is not None:
+            (index, phi, dphi, zr, dzr), i = found
+            return index[i], phi[i], dphi[i], zr[i], dzr[i]
+        geo = self.geometry(t)
+        if geo[0] is None:
+            return (*self._no_modes, geo[3], geo[4])
+        return geo
+
+    @property
+    def kernel_constants(self) -> tuple:
+        """The constant arguments of :func:`coupled_rates` after the geometry."""
+        return self.speed_m_s, self._girder, self._fast_vehicle.kernel, self._fused_controller
 
     def evaluate_reference(self, t: float, y: np.ndarray) -> tuple[np.ndarray, veh.VehicleResponse, np.ndarray, np.ndarray]:
         """:meth:`evaluate` the straightforward way, every span integrated (tests compare them)."""
@@ -221,8 +333,10 @@ class CoupledSystem:
             return np.empty(0)
         x0 = self.car_position(t0) + self._offsets
         first = np.floor(x0 / L) + 1.0  # next support ahead of each point
-        t = t0 + (first * L - x0) / v
-        t = t[(t < t1) & (first >= 0) & (first <= self.guideway.n_spans)]
+        n_max = int(np.floor(v * (t1 - t0) / L)) + 1  # most supports one point can pass
+        k = first + np.arange(n_max)[:, None]  # (n_max, points) the supports ahead, in order
+        t = t0 + (k * L - x0) / v
+        t = t[(t < t1) & (k >= 0) & (k <= self.guideway.n_spans)]
         return np.unique(t)
 
     def _support_gap(self, d0: float) -> float:
@@ -232,7 +346,25 @@ class CoupledSystem:
         return float(self.guideway.span_length_m - d.max())
 
     def rhs(self, t: float, y: np.ndarray) -> np.ndarray:
-        return self.evaluate(t, y)[0]
+        return self.rates(t, y)[0]
+
+    def rk4_stages(self, y: np.ndarray, h: float, k1: np.ndarray, t_middle: float, t_end: float) -> np.ndarray:
+        """The state after a classical RK4 step of ``h`` [s] from ``y`` with first stage
+        ``k1``, the others evaluated at ``t_middle`` and ``t_end`` (:func:`rk4_kernel`)."""
+        return rk4_kernel(y, h, k1, self.kernel_geometry(t_middle), self.kernel_geometry(t_end), *self.kernel_constants)
+
+    def rates_reference(self, t: float, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`rates` from :meth:`evaluate_reference` (every span, the plain functions)."""
+        dy, resp, dv, _q = self.evaluate_reference(t, y)
+        parts = (resp.qdd, resp.sensor_acc, resp.force, resp.magnet_gap, resp.sensor_gap, resp.sensor_gap_rate, dv)
+        return dy, np.concatenate(parts)
+
+    def rk4_stages_reference(self, y: np.ndarray, h: float, k1: np.ndarray, t_middle: float, t_end: float) -> np.ndarray:
+        """:meth:`rk4_stages` in plain Python with :meth:`rates_reference` (tests compare them)."""
+        k2 = self.rates_reference(t_middle, y + 0.5 * h * k1)[0]
+        k3 = self.rates_reference(t_middle, y + 0.5 * h * k2)[0]
+        k4 = self.rates_reference(t_end, y + h * k3)[0]
+        return y + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
     def sample(self, y: np.ndarray, resp: veh.VehicleResponse, dv: np.ndarray, q: np.ndarray) -> Sample:
         _, _, di = veh.split_state(y[self.layout.vehicle])
@@ -249,3 +381,48 @@ class CoupledSystem:
             deflection_mid=gw.midspan_deflection(q, self.guideway),
             moment_mid=gw.midspan_moment(q, self.guideway),
         )
+
+
+class RowRecorder:
+    """What the monolithic engine records per output step, as rows: the response vector of
+    :func:`coupled_rates`, the circuit currents and the monitored span's modal coordinates
+    (one copy into a preallocated array per step); :meth:`channels` turns them into the
+    channels of ``results.CHANNELS`` at the end, the same quantities as
+    :meth:`CoupledSystem.sample`."""
+
+    def __init__(self, system: CoupledSystem, capacity: int) -> None:
+        self.system = system
+        L, p = system.layout, system.guideway
+        self._current = slice(L.vehicle.start + 2 * veh.N_DOF, L.vehicle.stop)
+        g0, n = L.girder_q.start + p.monitor_span * p.modes_active, p.modes_active
+        self._monitored = slice(g0, g0 + n)
+        self._c0, self._q0 = RESPONSE_SIZE, RESPONSE_SIZE + veh.N_CIRCUITS
+        self.rows = np.full((capacity, self._q0 + n), np.nan)
+        self.time = np.full(capacity, np.nan)
+        self.n = 0
+
+    def add(self, t: float, y: np.ndarray, response: np.ndarray) -> None:
+        row = self.rows[self.n]
+        row[: self._c0] = response
+        row[self._c0 : self._q0] = y[self._current]
+        row[self._q0 :] = y[self._monitored]
+        self.time[self.n] = t
+        self.n += 1
+
+    def channels(self) -> dict[str, np.ndarray]:
+        rows = self.rows[: self.n]
+        resp, dv = split_response(rows[:, : self._c0])
+        deflection, moment = gw.midspan_values(rows[:, self._q0 :], self.system.guideway)
+        return {
+            "airgap": resp.magnet_gap,
+            "force": resp.force,
+            "sensor_gap": resp.sensor_gap,
+            "sensor_acc": resp.sensor_acc,
+            "carbody_acc": resp.qdd[:, 0],
+            "carbody_pitch_acc": resp.qdd[:, 1],
+            "bogie_acc": resp.qdd[:, 2:6],
+            "current": rows[:, self._c0 : self._q0],
+            "voltage": dv,
+            "deflection_mid": deflection,
+            "moment_mid": moment,
+        }

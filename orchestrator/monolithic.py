@@ -16,8 +16,8 @@ import time as _time
 
 import numpy as np
 
-from orchestrator.coupled import CoupledSystem
-from orchestrator.results import Divergence, Recorder, RunResult, find_divergence
+from orchestrator.coupled import CoupledSystem, RowRecorder, split_response
+from orchestrator.results import Divergence, RunResult, find_divergence
 from orchestrator.scenario import Scenario
 
 SOLVERS = ("rk4", "adaptive")
@@ -56,79 +56,99 @@ def run_monolithic(
 
 
 def _record(
-    system: CoupledSystem, recorder: Recorder, scenario: Scenario, t: float, y: np.ndarray, evaluated
+    system: CoupledSystem, recorder: RowRecorder, scenario: Scenario, t: float, y: np.ndarray, response: np.ndarray
 ) -> Divergence | None:
-    _dy, resp, dv, q = evaluated
-    sample = system.sample(y, resp, dv, q)
-    recorder.add(t, sample)
-    return find_divergence(t, sample, y, scenario, system.car_position(t), system.vehicle.nominal_gap_m)
+    """Record the response vector of ``system.rates(t, y)`` and check for divergence."""
+    recorder.add(t, y, response)
+    z0 = system.vehicle.nominal_gap_m
+    resp, dv = split_response(response)
+    # the quick test first (a sum is finite only if every term is; no gap at or below -z0),
+    # find_divergence names what happened
+    if np.isfinite(y.sum() + dv.sum()) and resp.magnet_gap.min() > -z0:
+        return None
+    sample = system.sample(y, resp, dv, y[system.layout.girder_q].reshape(system.guideway.state_shape))
+    return find_divergence(t, sample, y, scenario, system.car_position(t), z0)
 
 
 GEOMETRY_BLOCK = 500  # steps whose time-only geometry is computed at once (vectorised)
+KINK_GUARD_S = 1e-9  # [s] stages this close to a support crossing are moved to its proper side
 
 
-def _rk4(system: CoupledSystem, scenario: Scenario, progress: bool | None) -> tuple[Recorder, Divergence | None]:
+def _rk4(system: CoupledSystem, scenario: Scenario, progress: bool | None) -> tuple[RowRecorder, Divergence | None]:
     n, h = scenario.n_steps, scenario.time_step_s
-    recorder = Recorder(n + 1)
+    recorder = RowRecorder(system, n + 1)
     y = system.initial_state()
     divergence = None
     with np.errstate(all="ignore"), _progress(n, f"monolithic {scenario.name}", progress) as bar:
         for step in range(n + 1):
             t = step * h
-            if step % GEOMETRY_BLOCK == 0:  # the stage times of the next block of steps
-                t_block = np.arange(step, min(step + GEOMETRY_BLOCK, n + 1)) * h
-                system.prepare_geometry(np.concatenate((t_block, t_block + 0.5 * h, t_block + h)))
-            first = system.evaluate(t, y)  # k1 of this step doubles as the output sample at t
-            divergence = _record(system, recorder, scenario, t, y, first)
+            if step % GEOMETRY_BLOCK == 0:
+                block_start = step
+                block = _plan_block(system, np.arange(step, min(step + GEOMETRY_BLOCK, n) + 1) * h)
+            k1, response = system.rates(t, y)  # k1 of this step doubles as the output sample at t
+            divergence = _record(system, recorder, scenario, t, y, response)
             if divergence is not None or step == n:
                 break
-            y = _rk4_macro_step(system, t, y, h, first[0])
+            for a, b, starts, ends in block[step - block_start]:
+                y = _rk4_step(system, a, b, y, k1 if a == t else None, starts, ends)
             if step % 100 == 99:
                 bar.update(100)
     return recorder, divergence
 
 
-KINK_GUARD_S = 1e-9  # [s] stages this close to a support crossing are moved to its proper side
+def _plan_block(system: CoupledSystem, times: np.ndarray) -> list[list[tuple[float, float, bool, bool]]]:
+    """The RK4 (sub-)steps of the steps between consecutive ``times`` [s] (see
+    :func:`_substeps`), with the geometry of all their stage times prepared at once
+    (vectorised; the times are computed as :func:`_rk4_step` computes them, so that it finds
+    them by exact value)."""
+    g = KINK_GUARD_S
+    crossings = system.support_crossings(times[0] - g, times[-1] + g)
+    # the crossings within the guard of each step [t - g, t_next + g]
+    first = np.searchsorted(crossings, times[:-1] - g, side="left")
+    last = np.searchsorted(crossings, times[1:] + g, side="right")
+    steps = []
+    for t, t_next, i, j in zip(times[:-1].tolist(), times[1:].tolist(), first.tolist(), last.tolist()):
+        steps.append(_substeps(t, t_next, crossings[i:j]) if j > i else [(t, t_next, False, False)])
+    a, b = (np.array([s[k] for sub in steps for s in sub]) for k in (0, 1))
+    guard = 2 * g
+    system.prepare_geometry(np.unique(np.concatenate((times, a + guard, a + 0.5 * (b - a), b - guard))))
+    return steps
 
 
-def _rk4_step(
-    system: CoupledSystem, t: float, y: np.ndarray, h: float, k1: np.ndarray | None, starts_at_kink: bool, ends_at_kink: bool
-) -> np.ndarray:
-    """One classical RK4 step. A step that starts (ends) at a support crossing evaluates its
-    first (last) stage just after (before) it, so every stage sees the girder slope of the
-    span the point is on during the step."""
-    g = 2 * KINK_GUARD_S
-    if k1 is None or starts_at_kink:
-        k1 = system.rhs(t + g if starts_at_kink else t, y)
-    k2 = system.rhs(t + 0.5 * h, y + 0.5 * h * k1)
-    k3 = system.rhs(t + 0.5 * h, y + 0.5 * h * k2)
-    k4 = system.rhs(t + h - g if ends_at_kink else t + h, y + h * k3)
-    return y + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-
-
-def _rk4_macro_step(system: CoupledSystem, t: float, y: np.ndarray, h: float, k1: np.ndarray) -> np.ndarray:
-    """One RK4 step of size h, split into sub-steps at support crossings.
+def _substeps(t: float, t_next: float, crossings: np.ndarray) -> list[tuple[float, float, bool, bool]]:
+    """The step from ``t`` to ``t_next`` [s] split at the support ``crossings`` in it:
+    ``(start, end, starts_at_kink, ends_at_kink)`` of each sub-step.
 
     The girder line has a slope kink at every support, so the surface rate seen by a
     moving magnet or sensor jumps there; a step across such an instant would lose the
     4th order of RK4 (measured: 3 % of peak voltage at 1 ms on the Fig. 7 case).
     """
     g = KINK_GUARD_S
-    crossings = system.support_crossings(t - g, t + h + g)
-    if not len(crossings):
-        return _rk4_step(system, t, y, h, k1, False, False)
     near_start = bool(np.any(np.abs(crossings - t) <= g))
-    near_end = bool(np.any(np.abs(crossings - (t + h)) <= g))
-    inner = crossings[(crossings > t + g) & (crossings < t + h - g)]
-    edges = [t, *inner, t + h]
-    for n, (a, b) in enumerate(zip(edges[:-1], edges[1:])):
-        starts = near_start if n == 0 else True
-        ends = near_end if n == len(edges) - 2 else True
-        y = _rk4_step(system, a, y, b - a, k1 if n == 0 else None, starts, ends)
-    return y
+    near_end = bool(np.any(np.abs(crossings - t_next) <= g))
+    inner = crossings[(crossings > t + g) & (crossings < t_next - g)].tolist()
+    edges = [t, *inner, t_next]
+    last = len(edges) - 2
+    return [
+        (a, b, near_start if n == 0 else True, near_end if n == last else True)
+        for n, (a, b) in enumerate(zip(edges[:-1], edges[1:]))
+    ]
 
 
-def _adaptive(system: CoupledSystem, scenario: Scenario, rtol: float, atol: float) -> tuple[Recorder, Divergence | None]:
+def _rk4_step(
+    system: CoupledSystem, a: float, b: float, y: np.ndarray, k1: np.ndarray | None, starts_at_kink: bool, ends_at_kink: bool
+) -> np.ndarray:
+    """One classical RK4 step from time ``a`` to ``b`` [s]. A step that starts (ends) at a
+    support crossing evaluates its first (last) stage just after (before) it, so every stage
+    sees the girder slope of the span the point is on during the step."""
+    g = 2 * KINK_GUARD_S
+    h = b - a
+    if k1 is None or starts_at_kink:
+        k1 = system.rhs(a + g if starts_at_kink else a, y)
+    return system.rk4_stages(y, h, k1, a + 0.5 * h, b - g if ends_at_kink else b)
+
+
+def _adaptive(system: CoupledSystem, scenario: Scenario, rtol: float, atol: float) -> tuple[RowRecorder, Divergence | None]:
     """DOP853 at tight tolerance, restarted at every support crossing (a kink of the
     right-hand side) so that no step and no dense-output interpolation spans one."""
     from scipy.integrate import solve_ivp
@@ -148,7 +168,7 @@ def _adaptive(system: CoupledSystem, scenario: Scenario, rtol: float, atol: floa
     # segments end just before a crossing and the next starts just after it (2 ns skipped)
     starts = [0.0, *(crossings + KINK_GUARD_S)]
     ends = [*(crossings - KINK_GUARD_S), t_end]
-    recorder = Recorder(n + 2)
+    recorder = RowRecorder(system, n + 2)
     y = system.initial_state()
     done = 0  # samples recorded so far
     with np.errstate(all="ignore"):
@@ -163,12 +183,12 @@ def _adaptive(system: CoupledSystem, scenario: Scenario, rtol: float, atol: floa
             sol = solve_ivp(system.rhs, (a, b), y, method="DOP853", t_eval=t_eval, rtol=rtol, atol=atol, events=contact)
             for i in range(min(n_in, len(sol.t))):
                 t, yi = float(nominal[i]), sol.y[:, i]
-                divergence = _record(system, recorder, scenario, t, yi, system.evaluate(t, yi))
+                divergence = _record(system, recorder, scenario, t, yi, system.rates(t, yi)[1])
                 if divergence is not None:
                     return recorder, divergence
             if sol.status == 1 and len(sol.t_events[0]):
                 te, ye = float(sol.t_events[0][0]), sol.y_events[0][0]
-                return recorder, _record(system, recorder, scenario, te, ye, system.evaluate(te, ye))
+                return recorder, _record(system, recorder, scenario, te, ye, system.rates(te, ye)[1])
             if sol.status < 0:
                 t_fail = float(sol.t[-1]) if len(sol.t) else a
                 reason = f"solver failed: {sol.message}"

@@ -117,7 +117,8 @@ def test_monolithic_on_active_spans_matches_integrating_every_span(monkeypatch, 
     """The vehicle crosses four spans and leaves the monitored one: same time series."""
     sc = Scenario.from_dict({"run": {"run_length_m": 75.0, "em_model": em_model}, "guideway": {"n_spans": 5, "monitor_span": 2}})
     fast = run_monolithic(sc, progress=False)
-    monkeypatch.setattr(CoupledSystem, "evaluate", CoupledSystem.evaluate_reference)
+    monkeypatch.setattr(CoupledSystem, "rates", CoupledSystem.rates_reference)
+    monkeypatch.setattr(CoupledSystem, "rk4_stages", CoupledSystem.rk4_stages_reference)
     monkeypatch.setattr(CoupledSystem, "support_crossings", _reference_crossings)
     ref = run_monolithic(sc, progress=False)
     assert fast.status == ref.status == "ok"
@@ -126,14 +127,14 @@ def test_monolithic_on_active_spans_matches_integrating_every_span(monkeypatch, 
 
 
 def _reference_crossings(self: CoupledSystem, t0: float, t1: float) -> np.ndarray:
-    """CoupledSystem.support_crossings without its pre-check."""
+    """CoupledSystem.support_crossings the exhaustive way: every support, every point."""
     if not self.guideway.modes_active:
         return np.empty(0)
     L, v = self.guideway.span_length_m, self.speed_m_s
     x0 = self.car_position(t0) + self._offsets
-    first = np.floor(x0 / L) + 1.0
-    t = t0 + (first * L - x0) / v
-    return np.unique(t[(t < t1) & (first >= 0) & (first <= self.guideway.n_spans)])
+    supports = np.arange(self.guideway.n_spans + 1)[:, None] * L
+    t = t0 + (supports - x0) / v
+    return np.unique(t[(t > t0) & (t < t1)])
 
 
 def test_vehicle_advance_matches_reference() -> None:

@@ -26,6 +26,7 @@ from fmus.maglev_fmu_support import (  # noqa: F401
     channel_parameter_problems,
     derivatives,
     discretise,
+    jit,
     measurements,
     voltage,
 )
@@ -93,10 +94,15 @@ class Fused(NamedTuple):
 
 
 def fuse(ss: StateSpace) -> Fused:
-    return Fused(np.hstack((ss.A.T, ss.C[:, None])), np.hstack((ss.B.T, ss.D[:, None])))
+    return Fused(
+        np.ascontiguousarray(np.hstack((ss.A.T, ss.C[:, None]))), np.ascontiguousarray(np.hstack((ss.B.T, ss.D[:, None])))
+    )
 
 
-def rates_and_voltage(x: np.ndarray, acc: np.ndarray, gap: np.ndarray, fused: Fused) -> np.ndarray:
+@jit
+def rates_and_voltage(x: np.ndarray, acc: np.ndarray, gap: np.ndarray, fused: tuple) -> np.ndarray:
     """``(8, 6)``: estimator rates in columns 0-4 (:func:`derivatives`), voltage in column 5
-    (:func:`voltage`), for states ``x`` (8, 5) and measured ``acc``, ``gap`` (8,)."""
-    return x @ fused.XC + (acc[:, None] * fused.YD[0] + gap[:, None] * fused.YD[1])
+    (:func:`voltage`), for states ``x`` (8, 5) and measured ``acc``, ``gap`` (8,);
+    ``fused``: ``tuple(`` :class:`Fused` ``)`` (compiled code takes plain tuples fastest)."""
+    XC, YD = fused
+    return x @ XC + (acc[:, None] * YD[0] + gap[:, None] * YD[1])

@@ -23,6 +23,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from fmus.maglev_fmu_support import jit
+
 # Table 4 of the paper: deflection ratio -> (mass per length [t/m], first frequency [Hz]).
 DEFLECTION_RATIO_TABLE: dict[int, tuple[float, float]] = {
     500: (2.25, 2.56),
@@ -184,7 +186,13 @@ def girder_rate(points: ModalPoints, q: np.ndarray, qd: np.ndarray, speed_m_s: f
 
 def modal_acceleration(q: np.ndarray, qd: np.ndarray, modal_load: np.ndarray, p: GuidewayParams) -> np.ndarray:
     """qdd = Q - 2 xi omega qd - omega^2 q for every span and mode."""
-    return modal_load - p.modal_damping * qd - p.modal_stiffness * q
+    return modal_rates(q, qd, modal_load, p.modal_damping, p.modal_stiffness)
+
+
+@jit
+def modal_rates(q: np.ndarray, qd: np.ndarray, modal_load: np.ndarray, damping: np.ndarray, stiffness: np.ndarray) -> np.ndarray:
+    """:func:`modal_acceleration` with ``2 xi omega`` and ``omega^2`` per mode [1/s, 1/s^2] given."""
+    return modal_load - damping * qd - stiffness * q
 
 
 # --- fast path: only the spans under the vehicle ------------------------------------------
@@ -302,11 +310,21 @@ def active_surface(
 ) -> Surface:
     """:func:`surface` from the active modal coordinates ``q``, ``qd`` (A*N,) and the
     irregularity ``(zr, dzr)`` at the points."""
-    vg = shapes.phi @ q
-    vgd = shapes.phi @ qd + speed_m_s * (shapes.dphi @ q)
-    return Surface(vg + zr, vgd + speed_m_s * dzr, vg)
+    w, wdot, vg = surface_kernel(shapes.phi, shapes.dphi, q, qd, speed_m_s, zr, dzr)
+    return Surface(w, wdot, vg)
 
 
+@jit
+def surface_kernel(
+    phi: np.ndarray, dphi: np.ndarray, q: np.ndarray, qd: np.ndarray, speed_m_s: float, zr: np.ndarray, dzr: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`active_surface` as ``(w, wdot, girder deflection)`` at the points [m, m/s, m]."""
+    vg = phi @ q
+    vgd = phi @ qd + speed_m_s * (dphi @ q)
+    return vg + zr, vgd + speed_m_s * dzr, vg
+
+
+@jit
 def active_modal_force(phi: np.ndarray, force: np.ndarray) -> np.ndarray:
     """:func:`modal_force` on the active modes (A*N,) of point loads with shapes ``phi`` (P, A*N)."""
     return force @ phi
@@ -328,15 +346,23 @@ def free_vibration(q: np.ndarray, qd: np.ndarray, dt: float, p: GuidewayParams) 
 def midspan_deflection(q: np.ndarray, p: GuidewayParams, span: int | None = None) -> float:
     """Deflection at the centre of a span [m, down +] (default: the monitored span)."""
     s = p.monitor_span if span is None else span
-    return float(p.midspan_sine @ q[s] * p.shape_amplitude) if p.modes_active else 0.0
+    return float(midspan_values(q[s], p)[0]) if p.modes_active else 0.0
 
 
 def midspan_moment(q: np.ndarray, p: GuidewayParams, span: int | None = None) -> float:
     """Bending moment at the centre of a span, M = EI sum (n pi/L)^2 phi_n q_n [N m]."""
     s = p.monitor_span if span is None else span
+    return float(midspan_values(q[s], p)[1]) if p.modes_active else 0.0
+
+
+def midspan_values(q_span: np.ndarray, p: GuidewayParams) -> tuple[np.ndarray, np.ndarray]:
+    """``(deflection [m, down +], bending moment [N m])`` at the centre of a span with modal
+    coordinates ``q_span`` (..., n_modes): ``sum phi_n(L/2) q_n`` and ``EI sum (n pi/L)^2 phi_n(L/2) q_n``."""
+    q_span = np.asarray(q_span, dtype=float)
     if not p.modes_active:
-        return 0.0
-    return float(p.bending_stiffness_nm2 * p.midspan_curvature_shape @ q[s])
+        zero = np.zeros(q_span.shape[:-1])
+        return zero, zero
+    return q_span @ p.midspan_sine * p.shape_amplitude, p.bending_stiffness_nm2 * (q_span @ p.midspan_curvature_shape)
 
 
 def static_midspan_response(

@@ -28,6 +28,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from fmus.maglev_fmu_support import jit
+
 GRAVITY = 9.81  # m/s^2
 MU0 = 4e-7 * np.pi  # H/m
 
@@ -292,77 +294,185 @@ def derivatives(y: np.ndarray, response: VehicleResponse, dv: np.ndarray, p: Veh
     return np.concatenate((qd, response.qdd, didt))
 
 
+class VehicleKernel(NamedTuple):
+    """The constants of :class:`FastVehicle` as plain arrays and numbers, in the order the
+    compiled kernels unpack them (they get ``tuple(VehicleKernel(...))``: numba looks up a
+    plain tuple's type in C, a named tuple's in Python, ~50x slower per call).
+    ``[G q; H q; H qdot] = gap_map @ [q, qdot]`` and
+    ``[qdd; H qdd] = acc_state @ [q, qdot] - acc_force @ (F - F_m0)``."""
+
+    gap_map: np.ndarray  # (32, 20)
+    acc_state: np.ndarray  # (18, 20)
+    acc_force: np.ndarray  # (18, 16)
+    circuit: np.ndarray  # (16,) circuit of each magnet
+    f0: float  # F_m0 [N]
+    i0: float  # [A]
+    z0: float  # [m]
+    L0: float  # [H]
+    R: float  # [Ohm]
+    ki: float  # [N/A]
+    kz: float  # [N/m]
+    nonlinear: bool
+
+
+@jit
+def response_kernel(
+    y: np.ndarray, w_magnet: np.ndarray, w_sensor: np.ndarray, wdot_sensor: np.ndarray, k: VehicleKernel
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`respond` as ``(acc (18,) = [qdd, H qdd], force, magnet gap, sensor gap, sensor gap rate)``;
+    ``k``: the :class:`VehicleKernel` constants (a plain tuple)."""
+    gap_map, acc_state, acc_force, circuit, f0, i0, z0, _L0, _R, ki, kz, nonlinear = k
+    q20 = y[: 2 * N_DOF]
+    di = y[2 * N_DOF :]
+    gaps = gap_map @ q20
+    dz = gaps[:N_MAGNETS] - w_magnet
+    if nonlinear:
+        one_a = 1.0 + di / i0
+        ratio = one_a[circuit] / (1.0 + dz / z0)
+        force = f0 * ratio * ratio
+    else:
+        force = f0 + ki * di[circuit] - kz * dz
+    acc = acc_state @ q20 - acc_force @ (force - f0)
+    return (
+        acc,
+        force,
+        dz,
+        gaps[N_MAGNETS : N_MAGNETS + N_CIRCUITS] - w_sensor,
+        gaps[N_MAGNETS + N_CIRCUITS :] - wdot_sensor,
+    )
+
+
+@jit
+def current_rate_kernel(di: np.ndarray, gap: np.ndarray, gap_rate: np.ndarray, dv: np.ndarray, k: VehicleKernel) -> np.ndarray:
+    """:func:`current_rate`; ``k``: the :class:`VehicleKernel` constants (a plain tuple)."""
+    _gap_map, _acc_state, _acc_force, _circuit, _f0, i0, z0, L0, R, _ki, _kz, nonlinear = k
+    if nonlinear:
+        one_b = 1.0 + gap / z0
+        return (i0 / z0) * (1.0 + di / i0) / one_b * gap_rate + one_b * (dv - R * di) / L0
+    return (i0 / z0) * gap_rate + (dv - R * di) / L0
+
+
+@jit
+def rates_kernel(
+    y: np.ndarray,
+    w_magnet: np.ndarray,
+    w_sensor: np.ndarray,
+    wdot_sensor: np.ndarray,
+    dv: np.ndarray,
+    k: VehicleKernel,
+    out: np.ndarray,
+) -> None:
+    """:func:`derivatives` of :func:`respond` written into ``out`` (28,), voltages ``dv`` given."""
+    acc, _force, _dz, gap, gap_rate = response_kernel(y, w_magnet, w_sensor, wdot_sensor, k)
+    derivatives_kernel(y, acc, gap, gap_rate, dv, k, out)
+
+
+@jit
+def derivatives_kernel(
+    y: np.ndarray, acc: np.ndarray, gap: np.ndarray, gap_rate: np.ndarray, dv: np.ndarray, k: VehicleKernel, out: np.ndarray
+) -> None:
+    """:func:`derivatives` written into ``out`` (28,), from the ``acc``, sensor ``gap`` and
+    ``gap_rate`` of :func:`response_kernel` and the voltages ``dv``."""
+    out[:N_DOF] = y[N_DOF : 2 * N_DOF]
+    out[N_DOF : 2 * N_DOF] = acc[:N_DOF]
+    out[2 * N_DOF :] = current_rate_kernel(y[2 * N_DOF :], gap, gap_rate, dv, k)
+
+
+@jit
+def advance_kernel(
+    y: np.ndarray,
+    voltage: np.ndarray,
+    voltage_rate: np.ndarray,
+    w_magnet: np.ndarray,
+    wdot_magnet: np.ndarray,
+    w_sensor: np.ndarray,
+    wdot_sensor: np.ndarray,
+    h: float,
+    n_substeps: int,
+    k: VehicleKernel,
+) -> np.ndarray:
+    """:func:`advance`: ``n_substeps`` RK4 steps of ``h`` [s] (the loop of :func:`rk4_substeps`)."""
+    y = y.copy()
+    k1, k2, k3, k4 = np.empty(STATE_SIZE), np.empty(STATE_SIZE), np.empty(STATE_SIZE), np.empty(STATE_SIZE)
+    for n in range(n_substeps):
+        tau = n * h
+        mid, end = tau + 0.5 * h, tau + h
+        rates_kernel(
+            y, w_magnet + wdot_magnet * tau, w_sensor + wdot_sensor * tau, wdot_sensor, voltage + voltage_rate * tau, k, k1
+        )
+        y2 = y + 0.5 * h * k1
+        rates_kernel(
+            y2, w_magnet + wdot_magnet * mid, w_sensor + wdot_sensor * mid, wdot_sensor, voltage + voltage_rate * mid, k, k2
+        )
+        y3 = y + 0.5 * h * k2
+        rates_kernel(
+            y3, w_magnet + wdot_magnet * mid, w_sensor + wdot_sensor * mid, wdot_sensor, voltage + voltage_rate * mid, k, k3
+        )
+        y4 = y + h * k3
+        rates_kernel(
+            y4, w_magnet + wdot_magnet * end, w_sensor + wdot_sensor * end, wdot_sensor, voltage + voltage_rate * end, k, k4
+        )
+        y = y + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return y
+
+
 class FastVehicle:
     """:func:`respond`, :func:`current_rate` and :func:`derivatives` with the constant
-    matrices combined once, for the engines' inner loops.
+    matrices combined once (:class:`VehicleKernel`, kept as the plain tuple ``kernel``), for the engines' inner loops.
 
     The same equations as the functions above (tests compare them to ~1e-15): the gaps at
     magnets and sensors and the sensor gap rate are one product with ``[q, qdot]``; the
     accelerations ``qdd`` and the sensor accelerations ``H qdd`` are one affine map of
     ``[q, qdot]`` and the magnet forces (``M^-1`` folded in). Only the summation order of
     the matrix products differs; the magnet force and the current rate are the same
-    operations as :func:`magnet_force` and :func:`current_rate`.
+    operations as :func:`magnet_force` and :func:`current_rate`. The work is done by the
+    kernels (``response_kernel``, ...), compiled where numba is installed.
     """
 
     def __init__(self, p: VehicleParams) -> None:
         m = p.matrices
         self.p = p
         zero = np.zeros_like(m.sensor)
-        # [G q; H q; H qdot] = gap_map @ [q, qdot]
         top = np.hstack((m.magnet, np.zeros_like(m.magnet)))
-        self.gap_map = np.vstack((top, np.hstack((m.sensor, zero)), np.hstack((zero, m.sensor))))
-        # [qdd; H qdd] = acc_state @ [q, qdot] - acc_force @ (F - F_m0)
+        gap_map = np.vstack((top, np.hstack((m.sensor, zero)), np.hstack((zero, m.sensor))))
         inv_m = 1.0 / m.mass
         state = -np.hstack((m.stiffness, m.damping)) * inv_m[:, None]
         force = m.magnet.T * inv_m[:, None]
-        self.acc_state = np.vstack((state, m.sensor @ state))
-        self.acc_force = np.vstack((force, m.sensor @ force))
-        self.circuit = m.magnet_circuit
-        self.f0 = p.static_magnet_force_n
-        self.i0, self.z0, self.L0, self.R = p.nominal_current_a, p.nominal_gap_m, p.inductance_h, p.resistance_ohm
-        self.ki, self.kz = p.current_stiffness_n_a, p.gap_stiffness_n_m
-        self.nonlinear = p.nonlinear
+        self.kernel = tuple(VehicleKernel(
+            gap_map=np.ascontiguousarray(gap_map),
+            acc_state=np.ascontiguousarray(np.vstack((state, m.sensor @ state))),
+            acc_force=np.ascontiguousarray(np.vstack((force, m.sensor @ force))),
+            circuit=m.magnet_circuit.astype(np.int64),
+            f0=float(p.static_magnet_force_n),
+            i0=float(p.nominal_current_a),
+            z0=float(p.nominal_gap_m),
+            L0=float(p.inductance_h),
+            R=float(p.resistance_ohm),
+            ki=float(p.current_stiffness_n_a),
+            kz=float(p.gap_stiffness_n_m),
+            nonlinear=bool(p.nonlinear),
+        ))  # fmt: skip
 
     def respond(self, y: np.ndarray, w_magnet: np.ndarray, w_sensor: np.ndarray, wdot_sensor: np.ndarray) -> VehicleResponse:
         """:func:`respond`."""
-        q20 = y[: 2 * N_DOF]
-        di = y[2 * N_DOF :]
-        gaps = self.gap_map @ q20
-        dz = gaps[:N_MAGNETS] - w_magnet
-        if self.nonlinear:
-            one_a = 1.0 + di / self.i0
-            ratio = one_a.take(self.circuit) / (1.0 + dz / self.z0)
-            force = self.f0 * ratio * ratio
-        else:
-            force = self.f0 + self.ki * di.take(self.circuit) - self.kz * dz
-        acc = self.acc_state @ q20 - self.acc_force @ (force - self.f0)
+        acc, force, dz, gap, gap_rate = response_kernel(y, w_magnet, w_sensor, wdot_sensor, self.kernel)
         return VehicleResponse(
-            qdd=acc[:N_DOF],
-            force=force,
-            magnet_gap=dz,
-            sensor_gap=gaps[N_MAGNETS : N_MAGNETS + N_CIRCUITS] - w_sensor,
-            sensor_gap_rate=gaps[N_MAGNETS + N_CIRCUITS :] - wdot_sensor,
-            sensor_acc=acc[N_DOF:],
+            qdd=acc[:N_DOF], force=force, magnet_gap=dz, sensor_gap=gap, sensor_gap_rate=gap_rate, sensor_acc=acc[N_DOF:]
         )
 
     def magnet_gap(self, y: np.ndarray, w_magnet: np.ndarray) -> np.ndarray:
-        """The ``magnet_gap`` of :meth:`respond`, the same operations (bit for bit), nothing else."""
-        return (self.gap_map @ y[: 2 * N_DOF])[:N_MAGNETS] - w_magnet
+        """The ``magnet_gap`` of :meth:`respond` (the same kernel, so bit for bit)."""
+        return response_kernel(y, w_magnet, w_magnet[:N_CIRCUITS], w_magnet[:N_CIRCUITS], self.kernel)[2]
 
     def current_rate(self, di: np.ndarray, gap: np.ndarray, gap_rate: np.ndarray, dv: np.ndarray) -> np.ndarray:
         """:func:`current_rate`."""
-        i0, z0, L0 = self.i0, self.z0, self.L0
-        if self.nonlinear:
-            one_b = 1.0 + gap / z0
-            return (i0 / z0) * (1.0 + di / i0) / one_b * gap_rate + one_b * (dv - self.R * di) / L0
-        return (i0 / z0) * gap_rate + (dv - self.R * di) / L0
+        return current_rate_kernel(di, gap, gap_rate, dv, self.kernel)
 
     def derivatives(self, y: np.ndarray, response: VehicleResponse, dv: np.ndarray, out: np.ndarray) -> None:
         """:func:`derivatives` written into ``out`` (28,)."""
-        di = y[2 * N_DOF :]
         out[:N_DOF] = y[N_DOF : 2 * N_DOF]
         out[N_DOF : 2 * N_DOF] = response.qdd
-        out[2 * N_DOF :] = self.current_rate(di, response.sensor_gap, response.sensor_gap_rate, dv)
+        out[2 * N_DOF :] = self.current_rate(y[2 * N_DOF :], response.sensor_gap, response.sensor_gap_rate, dv)
 
 
 def contact_magnets(magnet_gap: np.ndarray, p: VehicleParams) -> np.ndarray:
@@ -404,19 +514,22 @@ def advance(y: np.ndarray, u: VehicleInputs, dt: float, p: VehicleParams, n_subs
 
     Voltages and the surface follow straight lines through the step: ``voltage +
     voltage_rate*tau`` and ``w + wdot*tau`` (rates 0 hold the value). Returns the new
-    state (a new array). Uses :class:`FastVehicle`; :func:`advance_reference` is the
-    same with :func:`respond` and :func:`derivatives`.
+    state (a new array). Runs :func:`advance_kernel` (the :class:`FastVehicle` equations);
+    :func:`advance_reference` is the same with :func:`respond` and :func:`derivatives`.
     """
-    h = dt / n_substeps
-    fast = p.fast
-
-    def rhs(yy: np.ndarray, tau: float) -> np.ndarray:
-        r = fast.respond(yy, u.w_magnet + u.wdot_magnet * tau, u.w_sensor + u.wdot_sensor * tau, u.wdot_sensor)
-        out = np.empty(STATE_SIZE)
-        fast.derivatives(yy, r, u.voltage + u.voltage_rate * tau, out)
-        return out
-
-    return rk4_substeps(rhs, np.array(y, dtype=float), h, n_substeps)
+    f = np.ascontiguousarray
+    return advance_kernel(
+        np.array(y, dtype=float),
+        f(u.voltage, dtype=float),
+        f(u.voltage_rate, dtype=float),
+        f(u.w_magnet, dtype=float),
+        f(u.wdot_magnet, dtype=float),
+        f(u.w_sensor, dtype=float),
+        f(u.wdot_sensor, dtype=float),
+        dt / n_substeps,
+        int(n_substeps),
+        p.fast.kernel,
+    )
 
 
 def advance_reference(y: np.ndarray, u: VehicleInputs, dt: float, p: VehicleParams, n_substeps: int = 1) -> np.ndarray:
