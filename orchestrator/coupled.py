@@ -187,8 +187,7 @@ class CoupledSystem:
             bool(n_active),
             self.layout.girder_q.start,
             n_g,
-            np.tile(p.modal_damping, n_active),
-            np.tile(p.modal_stiffness, n_active),
+            *p.active_constants(n_active),
         )
         self._no_modes = (np.zeros(1, dtype=np.int64), np.zeros((len(self._offsets), 1)), np.zeros((len(self._offsets), 1)))
         self._geometry: dict[float, tuple] = {}  # time -> (arrays, row) of prepare_geometry

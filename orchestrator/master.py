@@ -35,6 +35,10 @@ the run with status "diverged"; the data up to that point is kept.
 
 from __future__ import annotations
 
+import hashlib
+import os
+import shutil
+import tempfile
 import time as _time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -199,11 +203,45 @@ def system_for_scenario(scenario: Scenario, fmu_dir: Path | None = None) -> Syst
 
 
 # --- one FMU instance -------------------------------------------------------------------
+_FMI_WARNING, _FMI_DISCARD = 1, 2  # fmi2Status: OK, warning, discard, error, fatal, pending
+UNPACKED_DIR = ".unpacked"  # beside the FMUs: one folder per FMU file content
+
+
+def unpack_fmu(path: Path) -> str:
+    """The folder with the unpacked files of the FMU at ``path``.
+
+    Unpacked once per FMU content into ``<folder of the FMU>/.unpacked/<stem>-<digest>/`` and
+    kept: runs do not leave a temporary folder each, and the numba cache of our FMUs'
+    compiled kernels (keyed by the path and time stamp of their source) is found again by
+    the next process. Where that folder cannot be written, a temporary one (fmpy's default).
+    """
+    from fmpy import extract
+
+    digest = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+    target = path.parent / UNPACKED_DIR / f"{path.stem}-{digest}"
+    if target.is_dir():
+        return str(target)
+    try:
+        target.parent.mkdir(exist_ok=True)
+        staging = tempfile.mkdtemp(dir=target.parent, prefix=f".{path.stem}-")
+        extract(str(path), unzipdir=staging)
+        try:
+            os.rename(staging, target)  # atomic: a concurrent process sees all files or none
+        except OSError:  # another process was first
+            shutil.rmtree(staging, ignore_errors=True)
+        for old in target.parent.glob(f"{path.stem}-*"):  # earlier builds of this FMU
+            if old != target:
+                shutil.rmtree(old, ignore_errors=True)
+    except OSError:
+        pass
+    return str(target) if target.is_dir() else extract(str(path))
+
+
 class FmuUnit:
     """An FMU instance addressed by variable names (a thin layer over fmpy's FMU2Slave)."""
 
     def __init__(self, name: str, spec: UnitSpec) -> None:
-        from fmpy import extract, read_model_description
+        from fmpy import read_model_description
 
         self.name = name
         self.path = Path(spec.path)
@@ -216,10 +254,11 @@ class FmuUnit:
         if self.md.fmiVersion != "2.0" or self.md.coSimulation is None:
             raise CosimError(f"{name}: {self.path.name} must be an FMI 2.0 co-simulation FMU (got FMI {self.md.fmiVersion})")
         self.variables = {v.name: v for v in self.md.modelVariables}
-        self.unzipdir = extract(str(self.path))
+        self.unzipdir = unpack_fmu(self.path)
         self.slave = None
         self.running = False  # set once initialisation is over
         self.failed = False  # an FMI call returned error or fatal
+        self.rolls_back = False  # the master may set an earlier FMU state (corrector passes)
         self.parameters = spec.parameters
         self._refs_cache: dict[tuple[int, ...], tuple[Any, Any, np.ndarray]] = {}
         # the last getReal's references and values, valid until the next call that can change
@@ -258,9 +297,9 @@ class FmuUnit:
     # life cycle --------------------------------------------------------------------------
     def start(self, t0: float) -> None:
         from fmpy.fmi1 import FMICallException
-        from fmpy.fmi2 import FMU2Slave, fmi2Discard
+        from fmpy.fmi2 import FMU2Slave
 
-        self._fmi_error, self._fmi_discard = FMICallException, fmi2Discard  # kept for the inner loop
+        self._fmi_error = FMICallException
         cs = self.md.coSimulation
         self.slave = FMU2Slave(
             guid=self.md.guid, unzipDirectory=self.unzipdir, modelIdentifier=cs.modelIdentifier, instanceName=self.name
@@ -274,6 +313,10 @@ class FmuUnit:
             self.set_value(key, value)
         self.call("exitInitializationMode")
         self.can_roll_back = bool(cs.canGetAndSetFMUstate)
+        # the calls of every macro step go to the library's functions directly (the ctypes
+        # functions fmpy has typed), without fmpy's Python wrapper: ~4 us less per call
+        dll = self.slave.dll
+        self._get_real, self._set_real, self._step = dll.fmi2GetReal, dll.fmi2SetReal, dll.fmi2DoStep
         self.running = True
 
     def call(self, method: str, *args: Any, **kwargs: Any) -> Any:
@@ -324,8 +367,12 @@ class FmuUnit:
         key = tuple(refs)
         if self._read is not None and self._read[0] == key and self._pending is None:
             return self._read[1].copy()
+        if self._pending is not None:
+            self._flush()
         vr, values, view = self._buffers(refs, key)
-        self.call("fmi2GetReal", self.slave.component, vr, len(refs), values)
+        status = self._get_real(self.slave.component, vr, len(refs), values)
+        if status > _FMI_WARNING:
+            self._fail("fmi2GetReal", status)
         self._read = (key, view.copy())
         return view.copy()
 
@@ -342,7 +389,15 @@ class FmuUnit:
             return
         vr, buf, view = self._buffers(refs)
         view[:] = values
-        self.call("fmi2SetReal", self.slave.component, vr, len(refs), buf)
+        self._read = None
+        status = self._set_real(self.slave.component, vr, len(refs), buf)
+        if status > _FMI_WARNING:
+            self._fail("fmi2SetReal", status)
+
+    def _fail(self, method: str, status: int) -> None:
+        """Raise the FmuFailure of an FMI call that returned ``status`` (> warning)."""
+        self.failed = True
+        raise FmuFailure(f"{self.name} ({self.path.name}): {method} failed: {self._fmi_error(method, status)}")
 
     def _covered(self, pending: list[int], refs: list[int]) -> bool:
         key = (tuple(pending), tuple(refs))
@@ -361,13 +416,13 @@ class FmuUnit:
         if self._pending is not None:
             self._flush()
         self._read = None
-        try:
-            self.slave.doStep(currentCommunicationPoint=t, communicationStepSize=h)
-        except self._fmi_error as exc:
-            if getattr(exc, "status", None) == self._fmi_discard:
-                return False
+        status = self._step(self.slave.component, t, h, 0 if self.rolls_back else 1)  # 0: state may be set back
+        if status == _FMI_DISCARD:
+            return False
+        if status > _FMI_WARNING:
             self.failed = True
-            raise FmuFailure(f"{self.name} ({self.path.name}): doStep at t = {t:.6f} s failed: {exc}") from None
+            error = self._fmi_error("fmi2DoStep", status)
+            raise FmuFailure(f"{self.name} ({self.path.name}): doStep at t = {t:.6f} s failed: {error}")
         return True
 
     def get_state(self) -> Any:
@@ -546,6 +601,8 @@ class CoSimulation:
         if self.iterations and not all(u.can_roll_back for u in self.units.values()):
             names = [n for n, u in self.units.items() if not u.can_roll_back]
             raise CosimError(f"[cosim] iterations need FMU state get/set, which {names} do not support")
+        for unit in self.units.values():
+            unit.rolls_back = bool(self.iterations)
         self.t = t0
 
     def free(self) -> None:

@@ -4,8 +4,10 @@ and what happens with bad connections, failing FMUs and diverging runs."""
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
+import zipfile
 from dataclasses import replace
 from pathlib import Path
 from types import SimpleNamespace
@@ -23,6 +25,7 @@ from orchestrator.master import (
     exchange_plan,
     run_cosim,
     system_for_scenario,
+    unpack_fmu,
 )
 from orchestrator.monolithic import run_monolithic
 from orchestrator.results import EXIT_DIVERGED, EXIT_ERROR
@@ -180,3 +183,18 @@ def test_compare_command_writes_report(tmp_path: Path) -> None:
     assert set(diffs) == {"airgap", "carbody_acc", "bogie_acc", "deflection_mid", "current", "voltage"}
     assert 0 < diffs["airgap"] < 0.01
     assert (out / "compare.png").stat().st_size > 10_000
+
+
+def test_fmus_are_unpacked_once_per_content(tmp_path: Path) -> None:
+    """A kept folder per FMU content (no temporary folder per run; numba's cache of the FMU's
+    kernels is found again), a new one when the FMU is rebuilt, the old one removed."""
+    fmu = tmp_path / "maglev_controller.fmu"
+    shutil.copy(system_for_scenario(Scenario.from_dict(SHORT)).units["controller"].path, fmu)
+    first = Path(unpack_fmu(fmu))
+    assert (first / "modelDescription.xml").is_file() and first.parent == tmp_path / ".unpacked"
+    assert Path(unpack_fmu(fmu)) == first
+    with zipfile.ZipFile(fmu, "a") as z:  # rebuilt: other content
+        z.writestr("documentation/note.txt", "rebuilt")
+    second = Path(unpack_fmu(fmu))
+    assert second != first and (second / "documentation" / "note.txt").is_file()
+    assert [p.name for p in (tmp_path / ".unpacked").iterdir()] == [second.name]

@@ -360,6 +360,7 @@ def guideway_outputs(
         surf = model.active_surface(shapes, q[lo : lo + width].ravel(), qd[lo : lo + width].ravel(), s.speed_m_s, zr, dzr)
     else:
         surf = model.surface(model.modal_points(x, p), x, q, qd, s.speed_m_s, s.irregularity)
+    deflection, moment = model.midspan_values(q[p.monitor_span], p)  # = midspan_deflection, midspan_moment
     return {
         "w_magnet": surf.w[:N_LOADS],
         "wdot_magnet": surf.wdot[:N_LOADS],
@@ -367,6 +368,6 @@ def guideway_outputs(
         "wdot_sensor": surf.wdot[N_LOADS:],
         "x_magnet": x[:N_LOADS],
         "x_sensor": x[N_LOADS:],
-        "deflection_mid": np.float64(model.midspan_deflection(q, s.params)),
-        "moment_mid": np.float64(model.midspan_moment(q, s.params)),
+        "deflection_mid": np.float64(deflection),
+        "moment_mid": np.float64(moment),
     }

@@ -107,6 +107,14 @@ class GuidewayParams:
         """omega_n^2 [1/s^2] of the modal equations."""
         return self.omega * self.omega
 
+    def active_constants(self, n_spans: int) -> tuple[np.ndarray, np.ndarray]:
+        """:attr:`modal_damping` and :attr:`modal_stiffness` repeated for ``n_spans`` spans
+        (the active modes of :func:`advance_kernel` and the monolithic kernel), made once."""
+        cache = self.__dict__.setdefault("_active_constants", {})  # frozen: no attribute to set
+        if n_spans not in cache:
+            cache[n_spans] = (np.tile(self.modal_damping, n_spans), np.tile(self.modal_stiffness, n_spans))
+        return cache[n_spans]
+
     @cached_property
     def midspan_sine(self) -> np.ndarray:
         """sin(n pi / 2) of the modes: phi_n(L/2) / sqrt(2/(m L))."""
@@ -619,15 +627,51 @@ def advance(
     if geometry is None:
         geometry = step_geometry(x0, speed_m_s, dt, p, n_substeps)
     spans, tau, phi = geometry
-    shape = (len(spans), p.modes_active)
-
-    def rhs(qq: np.ndarray, vv: np.ndarray, n: int, stage: int) -> tuple[np.ndarray, np.ndarray]:
-        load = active_modal_force(phi[n, stage], force + force_rate * tau[n, stage]).reshape(shape)
-        return vv, modal_acceleration(qq, vv, load, p)
-
-    qa, qda = rk4_pair_substeps(rhs, q[spans], qd[spans], h, n_substeps)
+    n_active = len(spans)
+    qa, qda = advance_kernel(
+        q[spans].ravel(),
+        qd[spans].ravel(),
+        phi,
+        tau,
+        np.ascontiguousarray(force, dtype=float),
+        np.ascontiguousarray(force_rate, dtype=float),
+        h,
+        *p.active_constants(n_active),
+    )
     q, qd = q.copy(), qd.copy()
-    q[spans], qd[spans] = qa, qda
+    q[spans], qd[spans] = qa.reshape(n_active, -1), qda.reshape(n_active, -1)
+    return q, qd
+
+
+@jit
+def advance_kernel(
+    q: np.ndarray,
+    qd: np.ndarray,
+    phi: np.ndarray,
+    tau: np.ndarray,
+    force: np.ndarray,
+    force_rate: np.ndarray,
+    h: float,
+    damping: np.ndarray,
+    stiffness: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The RK4 sub-steps of :func:`advance` on the active modes ``q``, ``qd`` (A*N,): the loop
+    of :func:`rk4_pair_substeps` with loads ``force + force_rate*tau`` at the stage times
+    ``tau`` (n, 3) on the shapes ``phi`` (n, 3, P, A*N), and ``damping``, ``stiffness`` the
+    :func:`modal_rates` constants of those modes."""
+    for n in range(tau.shape[0]):
+        load = active_modal_force(phi[n, 0], force + force_rate * tau[n, 0])
+        a1, b1 = qd, modal_rates(q, qd, load, damping, stiffness)
+        q2, qd2 = q + 0.5 * h * a1, qd + 0.5 * h * b1
+        load = active_modal_force(phi[n, 1], force + force_rate * tau[n, 1])
+        a2, b2 = qd2, modal_rates(q2, qd2, load, damping, stiffness)
+        q3, qd3 = q + 0.5 * h * a2, qd + 0.5 * h * b2
+        a3, b3 = qd3, modal_rates(q3, qd3, load, damping, stiffness)
+        q4, qd4 = q + h * a3, qd + h * b3
+        load = active_modal_force(phi[n, 2], force + force_rate * tau[n, 2])
+        a4, b4 = qd4, modal_rates(q4, qd4, load, damping, stiffness)
+        q = q + (h / 6.0) * (a1 + 2 * a2 + 2 * a3 + a4)
+        qd = qd + (h / 6.0) * (b1 + 2 * b2 + 2 * b3 + b4)
     return q, qd
 
 
