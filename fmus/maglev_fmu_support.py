@@ -324,11 +324,25 @@ class MaglevSlave(Fmi2Slave):
             offsets = self.__dict__["_flat_offsets_cache"] = dict(zip(sizes, np.cumsum([0, *sizes.values()]).tolist()))
         return offsets
 
+    @property
+    def _flat_total(self) -> int:
+        """Length of the flat output vector."""
+        total = self.__dict__.get("_flat_total_cache")
+        if total is None:
+            total = self.__dict__["_flat_total_cache"] = sum(self._flat_sizes.values())
+        return total
+
     def _concatenate_outputs(self, out: dict[str, Any]) -> np.ndarray:
         """The registered outputs of ``out`` as one flat float vector, in registration order."""
-        flat = np.concatenate([np.atleast_1d(out[k]) for k in self._flat_sizes]).astype(float)
-        if flat.size != sum(self._flat_sizes.values()):  # every element of an output array must be registered
-            raise ValueError(f"outputs {dict(self._flat_sizes)} do not match the arrays of _outputs()")
+        offsets = self._flat_offsets
+        sizes = self._flat_sizes
+        flat = np.empty(self._flat_total)
+        for key, n in sizes.items():
+            value = out[key]
+            if np.size(value) != n:  # every element of an output array must be registered
+                raise ValueError(f"outputs {dict(sizes)} do not match the arrays of _outputs() ({key}: {np.size(value)})")
+            start = offsets[key]
+            flat[start : start + n] = value
         return flat
 
     def _flat_outputs(self, plan: np.ndarray | None = None) -> np.ndarray:
