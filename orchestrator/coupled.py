@@ -355,8 +355,8 @@ class CoupledSystem:
     def rates_reference(self, t: float, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`rates` from :meth:`evaluate_reference` (every span, the plain functions)."""
         dy, resp, dv, _q = self.evaluate_reference(t, y)
-        parts = (resp.qdd, resp.sensor_acc, resp.force, resp.magnet_gap, resp.sensor_gap, resp.sensor_gap_rate, dv)
-        return dy, np.concatenate(parts)
+        parts = {**resp._asdict(), "acc": np.concatenate((resp.qdd, resp.sensor_acc)), "voltage": dv}
+        return dy, np.concatenate([parts[name] for name, _ in RESPONSE_LAYOUT])
 
     def rk4_stages_reference(self, y: np.ndarray, h: float, k1: np.ndarray, t_middle: float, t_end: float) -> np.ndarray:
         """:meth:`rk4_stages` in plain Python with :meth:`rates_reference` (tests compare them)."""
@@ -367,19 +367,28 @@ class CoupledSystem:
 
     def sample(self, y: np.ndarray, resp: veh.VehicleResponse, dv: np.ndarray, q: np.ndarray) -> Sample:
         _, _, di = veh.split_state(y[self.layout.vehicle])
-        return Sample(
-            airgap=resp.magnet_gap,
-            force=resp.force,
-            sensor_gap=resp.sensor_gap,
-            sensor_acc=resp.sensor_acc,
-            carbody_acc=float(resp.qdd[0]),
-            carbody_pitch_acc=float(resp.qdd[1]),
-            bogie_acc=resp.qdd[2:6].copy(),
-            current=di.copy(),
-            voltage=dv,
-            deflection_mid=gw.midspan_deflection(q, self.guideway),
-            moment_mid=gw.midspan_moment(q, self.guideway),
-        )
+        p = self.guideway
+        return sample_of(resp, dv, di.copy(), *gw.midspan_values(q[p.monitor_span], p))
+
+
+def sample_of(
+    resp: veh.VehicleResponse, dv: np.ndarray, current: np.ndarray, deflection: np.ndarray, moment: np.ndarray
+) -> Sample:
+    """The :class:`Sample` of a vehicle response, voltages, currents and the monitored span's
+    midspan deflection and moment: of one instant, or of many (rows along a leading axis)."""
+    return Sample(
+        airgap=resp.magnet_gap,
+        force=resp.force,
+        sensor_gap=resp.sensor_gap,
+        sensor_acc=resp.sensor_acc,
+        carbody_acc=resp.qdd[..., 0],
+        carbody_pitch_acc=resp.qdd[..., 1],
+        bogie_acc=resp.qdd[..., 2:6],
+        current=current,
+        voltage=dv,
+        deflection_mid=deflection,
+        moment_mid=moment,
+    )
 
 
 class RowRecorder:
@@ -411,17 +420,5 @@ class RowRecorder:
     def channels(self) -> dict[str, np.ndarray]:
         rows = self.rows[: self.n]
         resp, dv = split_response(rows[:, : self._c0])
-        deflection, moment = gw.midspan_values(rows[:, self._q0 :], self.system.guideway)
-        return {
-            "airgap": resp.magnet_gap,
-            "force": resp.force,
-            "sensor_gap": resp.sensor_gap,
-            "sensor_acc": resp.sensor_acc,
-            "carbody_acc": resp.qdd[:, 0],
-            "carbody_pitch_acc": resp.qdd[:, 1],
-            "bogie_acc": resp.qdd[:, 2:6],
-            "current": rows[:, self._c0 : self._q0],
-            "voltage": dv,
-            "deflection_mid": deflection,
-            "moment_mid": moment,
-        }
+        midspan = gw.midspan_values(rows[:, self._q0 :], self.system.guideway)
+        return sample_of(resp, dv, rows[:, self._c0 : self._q0], *midspan)._asdict()

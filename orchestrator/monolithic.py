@@ -109,9 +109,12 @@ def _plan_block(system: CoupledSystem, times: np.ndarray) -> list[list[tuple[flo
     steps = []
     for t, t_next, i, j in zip(times[:-1].tolist(), times[1:].tolist(), first.tolist(), last.tolist()):
         steps.append(_substeps(t, t_next, crossings[i:j]) if j > i else [(t, t_next, False, False)])
-    a, b = (np.array([s[k] for sub in steps for s in sub]) for k in (0, 1))
-    guard = 2 * g
-    system.prepare_geometry(np.unique(np.concatenate((times, a + guard, a + 0.5 * (b - a), b - guard))))
+    flat = [s for sub in steps for s in sub]
+    a, b = (np.array([s[k] for s in flat], dtype=float) for k in (0, 1))
+    starts, ends = (np.array([s[k] for s in flat], dtype=bool) for k in (2, 3))
+    guard = 2 * g  # stages moved off a crossing (_rk4_step)
+    stages = (times, a + 0.5 * (b - a), a[starts] + guard, b[ends] - guard, a[~starts], b[~ends])
+    system.prepare_geometry(np.unique(np.concatenate(stages)))
     return steps
 
 
