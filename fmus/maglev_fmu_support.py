@@ -74,24 +74,34 @@ def _source_digest(folder: Path) -> str:
     return h.hexdigest()[:16]
 
 
-def _configure_cache() -> bool:
+def _configure_cache() -> Path | None:
     """Point numba's cache at ``<user cache>/maglev-numba/<digest of the kernels' sources>``
-    unless NUMBA_CACHE_DIR is set; False if no writable place is found (then no caching)."""
+    unless NUMBA_CACHE_DIR is set; the cache folder, or None if no writable place is found
+    (then nothing is cached)."""
     import numba
 
     if os.environ.get("NUMBA_CACHE_DIR"):
-        return True
+        return Path(os.environ["NUMBA_CACHE_DIR"])
     base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "maglev-numba"
     try:
         folder = base / _source_digest(Path(__file__).resolve().parent)
         folder.mkdir(parents=True, exist_ok=True)
     except OSError:
-        return False
+        return None
     numba.config.CACHE_DIR = str(folder)
-    return True
+    return folder
 
 
-_CACHE = _configure_cache() if JIT_ENABLED else False
+_CACHE_FOLDER = _configure_cache() if JIT_ENABLED else None
+_CACHE = _CACHE_FOLDER is not None
+
+
+def jit_cache_is_cold() -> bool:
+    """True when the kernels will be compiled in this process: numba is used and nothing of
+    this version of their sources is cached yet (the first run after an install or change)."""
+    if not JIT_ENABLED:
+        return False
+    return _CACHE_FOLDER is None or not any(_CACHE_FOLDER.rglob("*.nbi"))
 
 
 def jit(fn: Callable) -> Callable:
@@ -117,7 +127,8 @@ def flat_plan(vrs: list[int], slots: dict[int, tuple[str, int | None]], offsets:
 
 
 def group_plan(vrs: list[int], slots: dict[int, tuple[str, int]]) -> list | None:
-    """``[(array, indices, positions in vrs)]`` of the inputs ``vrs`` (None: not all are inputs)."""
+    """``[(array, indices, positions in vrs)]`` of the inputs ``vrs`` (None: not all are inputs);
+    indices and positions are slices where they are consecutive."""
     if not all(vr in slots for vr in vrs):
         return None
     groups: dict[str, tuple[list[int], list[int]]] = {}
@@ -126,7 +137,14 @@ def group_plan(vrs: list[int], slots: dict[int, tuple[str, int]]) -> list | None
         idx, where = groups.setdefault(array, ([], []))
         idx.append(i)
         where.append(pos)
-    return [(a, np.array(i, dtype=np.intp), np.array(w, dtype=np.intp)) for a, (i, w) in groups.items()]
+    return [(a, _as_index(i), _as_index(w)) for a, (i, w) in groups.items()]
+
+
+def _as_index(positions: list[int]) -> slice | np.ndarray:
+    """A slice where the positions are consecutive (a view, cheaper than fancy indexing)."""
+    if positions == list(range(positions[0], positions[0] + len(positions))):
+        return slice(positions[0], positions[0] + len(positions))
+    return np.array(positions, dtype=np.intp)
 
 
 # --- linear controller channels (used by both controller model modules) ------------------------

@@ -47,12 +47,21 @@ def _add_cosim_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--iterations", type=int, help="corrector passes per macro step with state rollback (default 0)")
 
 
+def _note_compilation() -> None:
+    """Say so before a run spends its first seconds compiling (the user would see nothing)."""
+    from fmus.maglev_fmu_support import jit_cache_is_cold
+
+    if jit_cache_is_cold():
+        print("maglev: first run of this version: compiling the model kernels with numba (~10 s, cached after)", file=sys.stderr)
+
+
 def cmd_compare(args: argparse.Namespace) -> int:
     from orchestrator.compare import write_compare
 
     scenario = _load(args.scenario, args.em, args)
     out = Path(args.out) if args.out else Path("results") / f"{scenario.name}_compare"
     print(f"maglev: {scenario.name}: co-simulation against the monolithic reference", file=sys.stderr)
+    _note_compilation()
     progress = False if args.quiet else None
     mono = engines.run(scenario, "monolithic", progress=progress)
     cosim = engines.run(scenario, "cosim", progress=progress)
@@ -76,6 +85,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"{scenario.run_length_m:g} m, {scenario.n_steps} steps of {scenario.time_step_s * 1e3:g} ms",
         file=sys.stderr,
     )
+    _note_compilation()
     result = engines.run(scenario, engine, progress=False if args.quiet else None)
     summary = write_run_outputs(result, out)
     _print_summary(summary, out)

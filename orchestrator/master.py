@@ -217,6 +217,7 @@ def unpack_fmu(path: Path) -> str:
     """
     from fmpy import extract
 
+    path = path.resolve()  # fmpy turns the folder into a file URI, which must be absolute
     digest = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
     target = path.parent / UNPACKED_DIR / f"{path.stem}-{digest}"
     if target.is_dir():

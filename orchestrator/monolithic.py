@@ -17,7 +17,7 @@ import time as _time
 import numpy as np
 
 from orchestrator.coupled import CoupledSystem, RowRecorder, split_response
-from orchestrator.results import Divergence, RunResult, find_divergence
+from orchestrator.results import Divergence, RunResult, find_divergence, surely_fine
 from orchestrator.scenario import Scenario
 
 SOLVERS = ("rk4", "adaptive")
@@ -62,9 +62,7 @@ def _record(
     recorder.add(t, y, response)
     z0 = system.vehicle.nominal_gap_m
     resp, dv = split_response(response)
-    # the quick test first (a sum is finite only if every term is; no gap at or below -z0),
-    # find_divergence names what happened
-    if np.isfinite(y.sum() + dv.sum()) and resp.magnet_gap.min() > -z0:
+    if surely_fine(y, resp.magnet_gap, dv, z0):  # the quick test first; find_divergence names what happened
         return None
     sample = system.sample(y, resp, dv, y[system.layout.girder_q].reshape(system.guideway.state_shape))
     return find_divergence(t, sample, y, scenario, system.car_position(t), z0)

@@ -90,12 +90,21 @@ class RunResult:
         return self.time * self.scenario.speed_m_s
 
 
+def surely_fine(state: np.ndarray, airgap: np.ndarray, voltage: np.ndarray, nominal_gap_m: float) -> bool:
+    """The quick test of every step: everything finite (a sum is finite only if every term
+    is) and no gap deviation at or below ``-z0``. False does not mean diverged (a sum of
+    finite values may overflow): :func:`find_divergence` then looks closely."""
+    return bool(np.isfinite(state.sum() + airgap.sum() + voltage.sum()) and airgap.min() > -nominal_gap_m)
+
+
 def find_divergence(
     t: float, sample: Sample, state: np.ndarray, scenario: Scenario, x_car: float, nominal_gap_m: float | None = None
 ) -> Divergence | None:
     """Contact (a total gap <= 0) or a non-finite state or response (``nominal_gap_m``:
     the scenario's z0, if the caller has it at hand)."""
     z0 = scenario.vehicle_params().nominal_gap_m if nominal_gap_m is None else nominal_gap_m
+    if surely_fine(state, sample.airgap, sample.voltage, z0):
+        return None
     distance = t * scenario.speed_m_s
     if not (np.all(np.isfinite(state)) and np.all(np.isfinite(sample.airgap)) and np.all(np.isfinite(sample.voltage))):
         return Divergence(t, x_car, distance, "non-finite")

@@ -18,7 +18,7 @@ from zipfile import ZipFile
 
 import numpy as np
 import pytest
-from fmpy import extract, read_model_description
+from fmpy import read_model_description
 from fmpy.fmi1 import FMICallException
 from fmpy.fmi2 import (
     FMU2Slave,
@@ -33,6 +33,7 @@ from fmus import build
 from fmus.controller import maglev_controller_model as ctl
 from fmus.guideway import maglev_guideway_model as gw
 from fmus.vehicle import maglev_vehicle_model as veh
+from orchestrator.master import unpack_fmu
 
 ROOT = Path(__file__).resolve().parents[1]
 DT = 1e-3
@@ -116,7 +117,7 @@ def fmus(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
 @pytest.fixture(scope="session")
 def unzipped(fmus: dict[str, Path]) -> dict[str, str]:
-    return {key: extract(str(path)) for key, path in fmus.items()}
+    return {key: unpack_fmu(path) for key, path in fmus.items()}
 
 
 def make(fmus: dict[str, Path], unzipped: dict[str, str], key: str, params: dict | None = None, name: str = "") -> Fmu:
@@ -408,14 +409,19 @@ def test_contact_with_the_rail_stops_the_step(fmus: dict[str, Path], unzipped: d
 # --- all three together --------------------------------------------------------------------
 def test_three_fmus_in_one_process_coupled(fmus: dict[str, Path], unzipped: dict[str, str]) -> None:
     """Closed loop at rest on the rigid approach: everything stays in equilibrium, and each
-    FMU imported its model module and its support module from its own resources folder."""
+    FMU imported its model module and its support module from an FMU's resources folder of
+    its own kind (pythonfmu imports a module name once per process: another test may have
+    loaded the same FMU from another folder first), never from the source tree."""
     v = make(fmus, unzipped, "vehicle", name="v")
     g = make(fmus, unzipped, "guideway", {"profile": "none"}, name="g")
     c = make(fmus, unzipped, "controller", name="c")
     try:
         for key in ("vehicle", "guideway", "controller"):
             for module in (sys.modules[f"maglev_{key}_model"], sys.modules[f"maglev_{key}_fmu_support"]):
-                assert Path(module.__file__).resolve().is_relative_to(Path(unzipped[key]).resolve())
+                source = Path(module.__file__).resolve()
+                assert source.parent.name == "resources" and not source.is_relative_to(ROOT / "fmus")
+                md = read_model_description(str(source.parent.parent / "modelDescription.xml"))
+                assert md.coSimulation.modelIdentifier == read_model_description(str(fmus[key])).coSimulation.modelIdentifier
         f0 = veh.VehicleParams().static_magnet_force_n
         for _ in range(20):
             for name in ("w_magnet", "wdot_magnet"):

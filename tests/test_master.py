@@ -198,3 +198,11 @@ def test_fmus_are_unpacked_once_per_content(tmp_path: Path) -> None:
     second = Path(unpack_fmu(fmu))
     assert second != first and (second / "documentation" / "note.txt").is_file()
     assert [p.name for p in (tmp_path / ".unpacked").iterdir()] == [second.name]
+
+
+def test_fmu_given_by_a_relative_path_runs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    shutil.copy(system_for_scenario(Scenario.from_dict(SHORT)).units["controller"].path, tmp_path / "mine.fmu")
+    monkeypatch.chdir(tmp_path)
+    assert Path(unpack_fmu(Path("mine.fmu"))).is_absolute()
+    sc = Scenario.from_dict({**SHORT, "run": {"run_length_m": 5.0}, "cosim": {"controller_fmu": "mine.fmu"}})
+    assert run_cosim(sc, progress=False).status == "ok"
