@@ -225,20 +225,16 @@ class CoupledSystem:
             index = np.array([self._active_index(int(v)) for v in starts])[where.reshape(t.shape)]
         return index, phi, dphi, zr, dzr
 
-    def prepare_geometry(self, times: np.ndarray, keep: bool = False) -> None:
+    def prepare_geometry(self, times: np.ndarray) -> None:
         """Compute the geometry at ``times`` at once (vectorised) for :meth:`kernel_geometry`
-        to look up; replaces what an earlier call prepared, unless ``keep``."""
+        to look up; replaces what an earlier call prepared."""
         times = np.asarray(times, dtype=float).ravel()
         index, phi, dphi, zr, dzr = self.geometry(times)
         if index is None:  # a rigid guideway: the kernel's stand-ins for the shapes
             k = len(times)
-            index, phi, dphi = (np.broadcast_to(a, (k, *a.shape)) for a in self._no_modes)
+            index, phi, dphi = (np.repeat(a[None], k, axis=0) for a in self._no_modes)  # writable: one kernel type
         block = (index, phi, dphi, zr, dzr)
-        new = dict(zip(times.tolist(), zip([block] * len(times), range(len(times)))))
-        if keep:
-            self._geometry.update(new)
-        else:
-            self._geometry = new
+        self._geometry = dict(zip(times.tolist(), zip([block] * len(times), range(len(times)))))
 
     def initial_state(self) -> np.ndarray:
         """Static equilibrium on the rigid approach: every deviation is zero."""

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import re
 import shutil
 import tempfile
 import time as _time
@@ -230,8 +231,9 @@ def unpack_fmu(path: Path) -> str:
             os.rename(staging, target)  # atomic: a concurrent process sees all files or none
         except OSError:  # another process was first
             shutil.rmtree(staging, ignore_errors=True)
-        for old in target.parent.glob(f"{path.stem}-*"):  # earlier builds of this FMU
-            if old != target:
+        for old in target.parent.iterdir():  # earlier builds of this FMU: <stem>-<16 hex digits>
+            name = old.name
+            if old != target and name[:-17] == path.stem and re.fullmatch(r"-[0-9a-f]{16}", name[-17:]):
                 shutil.rmtree(old, ignore_errors=True)
     except OSError:
         pass

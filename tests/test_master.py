@@ -190,6 +190,9 @@ def test_fmus_are_unpacked_once_per_content(tmp_path: Path) -> None:
     kernels is found again), a new one when the FMU is rebuilt, the old one removed."""
     fmu = tmp_path / "maglev_controller.fmu"
     shutil.copy(system_for_scenario(Scenario.from_dict(SHORT)).units["controller"].path, fmu)
+    other = tmp_path / "maglev_controller-x.fmu"  # another FMU whose name starts the same
+    shutil.copy(fmu, other)
+    kept = Path(unpack_fmu(other))
     first = Path(unpack_fmu(fmu))
     assert (first / "modelDescription.xml").is_file() and first.parent == tmp_path / ".unpacked"
     assert Path(unpack_fmu(fmu)) == first
@@ -197,7 +200,7 @@ def test_fmus_are_unpacked_once_per_content(tmp_path: Path) -> None:
         z.writestr("documentation/note.txt", "rebuilt")
     second = Path(unpack_fmu(fmu))
     assert second != first and (second / "documentation" / "note.txt").is_file()
-    assert [p.name for p in (tmp_path / ".unpacked").iterdir()] == [second.name]
+    assert sorted(p.name for p in (tmp_path / ".unpacked").iterdir()) == sorted([second.name, kept.name])
 
 
 def test_fmu_given_by_a_relative_path_runs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -371,8 +371,8 @@ def rates_kernel(
 def derivatives_kernel(
     y: np.ndarray, acc: np.ndarray, gap: np.ndarray, gap_rate: np.ndarray, dv: np.ndarray, k: VehicleKernel, out: np.ndarray
 ) -> None:
-    """:func:`derivatives` written into ``out`` (28,), from the ``acc``, sensor ``gap`` and
-    ``gap_rate`` of :func:`response_kernel` and the voltages ``dv``."""
+    """:func:`derivatives` written into ``out`` (28,), from the ``acc`` (qdd first), sensor
+    ``gap`` and ``gap_rate`` of :func:`response_kernel` and the voltages ``dv``."""
     out[:N_DOF] = y[N_DOF : 2 * N_DOF]
     out[N_DOF : 2 * N_DOF] = acc[:N_DOF]
     out[2 * N_DOF :] = current_rate_kernel(y[2 * N_DOF :], gap, gap_rate, dv, k)
@@ -469,10 +469,8 @@ class FastVehicle:
         return current_rate_kernel(di, gap, gap_rate, dv, self.kernel)
 
     def derivatives(self, y: np.ndarray, response: VehicleResponse, dv: np.ndarray, out: np.ndarray) -> None:
-        """:func:`derivatives` written into ``out`` (28,)."""
-        out[:N_DOF] = y[N_DOF : 2 * N_DOF]
-        out[N_DOF : 2 * N_DOF] = response.qdd
-        out[2 * N_DOF :] = self.current_rate(y[2 * N_DOF :], response.sensor_gap, response.sensor_gap_rate, dv)
+        """:func:`derivatives` written into ``out`` (28,) (:func:`derivatives_kernel`)."""
+        derivatives_kernel(y, response.qdd, response.sensor_gap, response.sensor_gap_rate, dv, self.kernel, out)
 
 
 def contact_magnets(magnet_gap: np.ndarray, p: VehicleParams) -> np.ndarray:
