@@ -43,21 +43,25 @@ import numpy as np
 from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability, Real
 from pythonfmu.enums import Fmi2Status
 
-
 # --- optional compilation of the model kernels ---------------------------------------------------
 # The hot functions of the model modules (the kernels: right-hand sides and RK4 loops on small
 # arrays) are written so that they are valid numpy *and* valid numba: with numba installed they
 # are compiled (a small-array numpy call costs ~1 us of overhead, the compiled kernel a fraction
 # of it); without it, or with MAGLEV_JIT=0, the very same function runs as plain numpy. So an
 # FMU still runs where only numpy and scipy are installed, and there is one source either way.
+NUMBA_MIN = (0, 59)  # as pyproject.toml asks (tested with 0.68); an older numba means plain numpy
+
+
 def _jit_wanted() -> bool:
     if os.environ.get("MAGLEV_JIT", "1").strip().lower() in ("0", "false", "no", "off"):
         return False
-    try:
-        import numba  # noqa: F401
-    except ImportError:
+    try:  # an FMU may run in someone else's Python: any numba that will not do means plain numpy
+        import numba
+
+        version = tuple(int(part) for part in numba.__version__.split(".")[:2])
+    except Exception:  # noqa: BLE001 - missing, broken (e.g. built for another numpy) or odd version
         return False
-    return True
+    return version >= NUMBA_MIN
 
 
 JIT_ENABLED = _jit_wanted()
