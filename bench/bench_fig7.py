@@ -129,7 +129,9 @@ def main() -> None:
         f"Fig. 7 case: {scenario.run_length_m:g} m at {scenario.speed_m_s * 3.6:g} km/h, {sim:g} s simulated, "
         f"{scenario.n_steps} steps of {scenario.time_step_s * 1e3:g} ms"
     )
-    run_cosim(scenario.with_values(run={"run_length_m": 5.0}), progress=False)  # build FMUs, warm up
+    short = scenario.with_values(run={"run_length_m": 5.0})
+    run_cosim(short, progress=False)  # build the FMUs; load (or compile) their kernels
+    run_monolithic(short, progress=False)  # load (or compile) the engine's kernels
     t_mono, r_mono = best_of(args.repeat, lambda: run_monolithic(scenario, progress=False))
     t_cos, r_cos = best_of(args.repeat, lambda: run_cosim(scenario, progress=False))
     for name, t, r in (("monolithic RK4", t_mono, r_mono), (f"co-simulation {r_cos.engine}", t_cos, r_cos)):

@@ -42,7 +42,9 @@ def main() -> None:
     base = load_scenario(ROOT / "scenarios" / "fig7_kimm02_300kmh.toml")
     length = args.seconds * base.speed_m_s
     cases = {n: base.with_values(run={"run_length_m": length}, guideway={"n_spans": n, "monitor_span": 3}) for n in (30, 120)}
-    run_cosim(cases[30].with_values(run={"run_length_m": 5.0}), progress=False)  # build FMUs, warm up
+    short = cases[30].with_values(run={"run_length_m": 5.0})
+    run_cosim(short, progress=False)  # build the FMUs; load (or compile) their kernels
+    run_monolithic(short, progress=False)  # load (or compile) the engine's kernels
     print(f"{length:.0f} m at {base.speed_m_s * 3.6:g} km/h ({args.seconds:g} s), monitored span 3, best of {args.repeat}")
     for name, fn in (("monolithic RK4", run_monolithic), ("co-simulation", run_cosim)):
         cost = {n: per_step(fn, sc, args.repeat) for n, sc in cases.items()}
