@@ -52,6 +52,9 @@ def test_fast_vehicle_matches_respond_and_current_rate(em_model: str) -> None:
         out = np.empty(veh.STATE_SIZE)
         p.fast.derivatives(y, ref, dv, out)
         assert rel(out, veh.derivatives(y, ref, dv, p)) < 1e-15
+        di, didt, dzdot = y[20:], RNG.normal(size=8) * 100.0, RNG.normal(size=16) * 1e-2
+        rate = veh.force_rate_kernel(di, didt, ref.magnet_gap, dzdot, p.fast.kernel)
+        assert rel(rate, veh.magnet_force_rate(di, didt, ref.magnet_gap, dzdot, p)) < 1e-15
 
 
 def test_fused_controller_matches_derivatives_and_voltage() -> None:

@@ -159,7 +159,7 @@ class MaglevVehicle(support.MaglevSlave):
             causality=Fmi2Causality.output,
             variability=Fmi2Variability.discrete,
             description="0, or the number of the first magnet whose total gap z0 + airgap <= 0 (it hit the rail)",
-            getter=lambda: int(self._outputs()["contact_magnet"]),
+            getter=lambda: first_contact(self._core_outputs()["airgap"], self.params()),  # only when read
         )
         self.add_variable(contact, "")
 
@@ -313,7 +313,6 @@ def vehicle_core(y: np.ndarray, u: model.VehicleInputs, x_car_m: float, p: model
         "bogie_acc": r.qdd[2 : 2 + N_BOG],
         "carbody_acc": np.float64(r.qdd[0]),
         "carbody_pitch_acc": np.float64(r.qdd[1]),
-        "contact_magnet": np.int64(first_contact(r.magnet_gap, p)),
         "_sensor_rate": r.sensor_gap_rate,
         "_magnet_rate": m.magnet @ qd,
     }
@@ -340,7 +339,7 @@ def vehicle_force_rate(
     di = model.split_state(y)[2]
     didt = p.fast.current_rate(di, core["gap"], gap_rate, u.voltage)
     airgap_rate = core["_magnet_rate"] - u.wdot_magnet
-    return model.magnet_force_rate(di, didt, core["airgap"], airgap_rate, p)
+    return model.force_rate_kernel(di, didt, core["airgap"], airgap_rate, p.fast.kernel)  # = model.magnet_force_rate
 
 
 def vehicle_dependencies(p: model.VehicleParams) -> dict[str, list[str]]:

@@ -353,6 +353,20 @@ def current_rate_kernel(di: np.ndarray, gap: np.ndarray, gap_rate: np.ndarray, d
 
 
 @jit
+def force_rate_kernel(di: np.ndarray, didt: np.ndarray, dz: np.ndarray, dzdot: np.ndarray, k: tuple) -> np.ndarray:
+    """:func:`magnet_force_rate` (the same operations); ``k``: the :class:`VehicleKernel` constants."""
+    _gap_map, _acc_state, _acc_force, circuit, f0, i0, z0, _L0, _R, ki, kz, nonlinear = k
+    di_m, didt_m = di[circuit], didt[circuit]
+    if nonlinear:
+        one_a = 1.0 + di_m / i0
+        one_b = 1.0 + dz / z0
+        ratio = one_a / one_b
+        force = f0 * ratio * ratio
+        return 2.0 * force * (didt_m / (i0 * one_a) - dzdot / (z0 * one_b))
+    return ki * didt_m - kz * dzdot
+
+
+@jit
 def rates_kernel(
     y: np.ndarray,
     w_magnet: np.ndarray,
