@@ -204,6 +204,16 @@ def system_for_scenario(scenario: Scenario, fmu_dir: Path | None = None) -> Syst
 
 
 # --- one FMU instance -------------------------------------------------------------------
+def _transfer_values(got: np.ndarray, n_moved: int, n_set: int) -> np.ndarray:
+    """What a transfer sets from what it read (values, rates, extras): the first ``n_moved``
+    values, then zeros up to ``n_set`` (rate inputs of held signals)."""
+    if n_set > n_moved:
+        values = np.zeros(n_set)
+        values[:n_moved] = got[:n_moved]
+        return values
+    return got[:n_set]
+
+
 _FMI_WARNING, _FMI_DISCARD = 1, 2  # fmi2Status: OK, warning, discard, error, fatal, pending
 UNPACKED_DIR = ".unpacked"  # beside the FMUs: one folder per FMU file content
 
@@ -271,6 +281,10 @@ class FmuUnit:
         # call is a setReal of (at least) the same references, which would overwrite it anyway
         self._pending: tuple[list[int], np.ndarray] | None = None
         self._covers: dict[tuple[tuple[int, ...], tuple[int, ...]], bool] = {}
+        # reference lists whose buffer (_buffers) holds the values the FMU's inputs have now:
+        # a setReal of the same list with the same values (bit for bit) is then skipped
+        self._sent: set[tuple[int, ...]] = set()
+        self._overlaps: dict[tuple[tuple[int, ...], tuple[int, ...]], bool] = {}
 
     # interface checks ------------------------------------------------------------------
     def require(self, var: str, causality: str, what: str) -> Any:
@@ -329,6 +343,7 @@ class FmuUnit:
             self._flush()
         if method != "fmi2GetReal":
             self._read = None
+            self._sent.clear()  # e.g. a state set back brings other inputs
         try:
             return getattr(self.slave, method)(*args, **kwargs)
         except self._fmi_error as exc:
@@ -390,12 +405,28 @@ class FmuUnit:
         if defer:
             self._pending = (refs, np.array(values, dtype=float))
             return
-        vr, buf, view = self._buffers(refs)
-        view[:] = values
+        key = tuple(refs)
+        vr, buf, view = self._buffers(refs, key)
+        if key in self._sent:
+            new = np.asarray(values, dtype=float)
+            if view.tobytes() == new.tobytes():  # the FMU has these inputs already
+                return
+            view[:] = new
+        else:
+            view[:] = values
         self._read = None
         status = self._set_real(self.slave.component, vr, len(refs), buf)
         if status > _FMI_WARNING:
             self._fail("fmi2SetReal", status)
+        for other in [k for k in self._sent if k != key and self._overlap(k, key)]:
+            self._sent.discard(other)  # those inputs changed under that list's buffer
+        self._sent.add(key)
+
+    def _overlap(self, a: tuple[int, ...], b: tuple[int, ...]) -> bool:
+        hit = self._overlaps.get((a, b))
+        if hit is None:
+            hit = self._overlaps[(a, b)] = not set(a).isdisjoint(b)
+        return hit
 
     def _fail(self, method: str, status: int) -> None:
         """Raise the FmuFailure of an FMI call that returned ``status`` (> warning)."""
@@ -620,12 +651,7 @@ class CoSimulation:
         units = self.units
         for n, (tr, get_refs, set_refs, n_moved, n_set) in enumerate(self._batches):
             got = read[n] = units[tr.src].get(get_refs)  # values, rates, extras
-            if n_set > n_moved:  # rates, zeros for the held signals
-                values = np.zeros(n_set)
-                values[:n_moved] = got[:n_moved]
-            else:
-                values = got[:n_set]
-            units[tr.dst].set(set_refs, values)
+            units[tr.dst].set(set_refs, _transfer_values(got, n_moved, n_set))
             moved[n] = got[: len(tr.src_refs)]
         self._last_exchange, self._last_read = moved, read
         self._fresh = True
@@ -711,15 +737,18 @@ class CoSimulation:
         # The outputs read after a unit's step are kept: its inputs do not change again in
         # this pass, so they are what it still outputs when a later unit takes them. The
         # last unit's inputs are set with defer=True: the exchange that follows sets them again.
-        ends: dict[int, np.ndarray] = {}
+        # A unit takes the whole transfer the exchange will set (values and rates), so that the
+        # exchange finds it set already and its outputs read (no call for either).
+        got: dict[int, np.ndarray] = {}
         for name, unit, takes, reads, defer in self._gs_schedule:
             if not unit.do_step(t, h):
                 return name
-            for n, dst_refs in takes:
-                unit.set(dst_refs, ends[n], defer=defer)
+            for n, set_refs, n_moved, n_set in takes:
+                unit.set(set_refs, _transfer_values(got[n], n_moved, n_set), defer=defer)
             for n, get_refs, n_src, secant in reads:
                 # read what the next exchange reads (the unit may answer it without a call)
-                end = ends[n] = unit.get(get_refs)[:n_src]
+                got[n] = unit.get(get_refs)
+                end = got[n][:n_src]
                 if secant is not None:  # as _set_secant_rates
                     dst, refs, rate_index = secant
                     dst.set(refs, (end - start_values[n])[rate_index] / h)
@@ -735,7 +764,7 @@ class CoSimulation:
         schedule = []
         for i, name in enumerate(order):
             before = set(order[:i])
-            takes = [(n, tr.dst_refs) for n, tr in enumerate(self.plan) if tr.dst == name and tr.src in before]
+            takes = [(n, b[2], b[3], b[4]) for n, b in enumerate(self._batches) if b[0].dst == name and b[0].src in before]
             reads = []
             for n, (tr, get_refs, _set_refs, _n_moved, _n_set) in enumerate(self._batches):
                 if tr.src == name and tr.dst != name and tr.dst not in before:
