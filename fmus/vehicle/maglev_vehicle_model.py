@@ -317,7 +317,7 @@ class VehicleKernel(NamedTuple):
 
 @jit
 def response_kernel(
-    y: np.ndarray, w_magnet: np.ndarray, w_sensor: np.ndarray, wdot_sensor: np.ndarray, k: VehicleKernel
+    y: np.ndarray, w_magnet: np.ndarray, w_sensor: np.ndarray, wdot_sensor: np.ndarray, k: tuple
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """:func:`respond` as ``(acc (18,) = [qdd, H qdd], force, magnet gap, sensor gap, sensor gap rate)``;
     ``k``: the :class:`VehicleKernel` constants (a plain tuple)."""
@@ -343,7 +343,7 @@ def response_kernel(
 
 
 @jit
-def current_rate_kernel(di: np.ndarray, gap: np.ndarray, gap_rate: np.ndarray, dv: np.ndarray, k: VehicleKernel) -> np.ndarray:
+def current_rate_kernel(di: np.ndarray, gap: np.ndarray, gap_rate: np.ndarray, dv: np.ndarray, k: tuple) -> np.ndarray:
     """:func:`current_rate`; ``k``: the :class:`VehicleKernel` constants (a plain tuple)."""
     _gap_map, _acc_state, _acc_force, _circuit, _f0, i0, z0, L0, R, _ki, _kz, nonlinear = k
     if nonlinear:
@@ -373,7 +373,7 @@ def rates_kernel(
     w_sensor: np.ndarray,
     wdot_sensor: np.ndarray,
     dv: np.ndarray,
-    k: VehicleKernel,
+    k: tuple,
     out: np.ndarray,
 ) -> None:
     """:func:`derivatives` of :func:`respond` written into ``out`` (28,), voltages ``dv`` given."""
@@ -383,7 +383,7 @@ def rates_kernel(
 
 @jit
 def derivatives_kernel(
-    y: np.ndarray, acc: np.ndarray, gap: np.ndarray, gap_rate: np.ndarray, dv: np.ndarray, k: VehicleKernel, out: np.ndarray
+    y: np.ndarray, acc: np.ndarray, gap: np.ndarray, gap_rate: np.ndarray, dv: np.ndarray, k: tuple, out: np.ndarray
 ) -> None:
     """:func:`derivatives` written into ``out`` (28,), from the ``acc`` (qdd first), sensor
     ``gap`` and ``gap_rate`` of :func:`response_kernel` and the voltages ``dv``."""
@@ -403,7 +403,7 @@ def advance_kernel(
     wdot_sensor: np.ndarray,
     h: float,
     n_substeps: int,
-    k: VehicleKernel,
+    k: tuple,
 ) -> np.ndarray:
     """:func:`advance`: ``n_substeps`` RK4 steps of ``h`` [s] (the loop of :func:`rk4_substeps`)."""
     y = y.copy()
