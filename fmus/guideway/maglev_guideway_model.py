@@ -354,13 +354,13 @@ def free_vibration(q: np.ndarray, qd: np.ndarray, dt: float, p: GuidewayParams) 
 def midspan_deflection(q: np.ndarray, p: GuidewayParams, span: int | None = None) -> float:
     """Deflection at the centre of a span [m, down +] (default: the monitored span)."""
     s = p.monitor_span if span is None else span
-    return float(midspan_values(q[s], p)[0]) if p.modes_active else 0.0
+    return float(midspan_values(q[s], p)[0])  # 0 without modes
 
 
 def midspan_moment(q: np.ndarray, p: GuidewayParams, span: int | None = None) -> float:
     """Bending moment at the centre of a span, M = EI sum (n pi/L)^2 phi_n q_n [N m]."""
     s = p.monitor_span if span is None else span
-    return float(midspan_values(q[s], p)[1]) if p.modes_active else 0.0
+    return float(midspan_values(q[s], p)[1])  # 0 without modes
 
 
 def midspan_values(q_span: np.ndarray, p: GuidewayParams) -> tuple[np.ndarray, np.ndarray]:
