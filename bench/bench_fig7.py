@@ -22,7 +22,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from orchestrator import master  # noqa: E402
+from orchestrator import fmu_unit, master  # noqa: E402
 from orchestrator.master import run_cosim  # noqa: E402
 from orchestrator.monolithic import run_monolithic  # noqa: E402
 from orchestrator.scenario import load_scenario  # noqa: E402
@@ -89,7 +89,7 @@ def breakdown(scenario, duration_s: float) -> None:
     run_cosim(short, progress=False)  # FMUs built, libraries loaded, modules imported
     timers = Timers()
     for name in ("get", "set", "do_step", "get_state", "set_state"):
-        timers.wrap(master.FmuUnit, name, lambda u, name=name: f"FmuUnit.{name} {u.name}")
+        timers.wrap(fmu_unit.FmuUnit, name, lambda u, name=name: f"FmuUnit.{name} {u.name}")
     for unit, cls in model_step_classes().items():
         timers.wrap(cls, "do_step", lambda s, unit=unit: f"model do_step {unit}")
     for name in ("exchange", "sample"):

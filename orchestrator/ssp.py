@@ -4,7 +4,7 @@
 Parameterization archive: ``SystemStructure.ssd`` with the three FMUs as Components
 (``resources/maglev_vehicle.fmu`` etc.), a Connector (with causality and Real type) for
 every connected variable and every recorded response, the Connections of
-:func:`orchestrator.master.default_connections` (with the rate outputs ``wdot_*``,
+:func:`orchestrator.system.default_connections` (with the rate outputs ``wdot_*``,
 ``force_rate`` and ``gap_rate`` as plain connections, as our Jacobi exchanges them), the
 scenario's parameter values inline as ``ParameterBindings`` (``ssv:ParameterSet``), unit
 definitions and a ``DefaultExperiment``. The FMUs go into ``resources/``.
@@ -29,8 +29,9 @@ from xml.etree import ElementTree as ET
 
 import numpy as np
 
-from orchestrator.master import CosimError, SystemDescription, system_for_scenario
+from orchestrator.fmu_unit import CosimError
 from orchestrator.scenario import Scenario
+from orchestrator.system import SystemDescription, system_for_scenario
 
 NS = {
     "ssd": "http://ssp-standard.org/SSP1/SystemStructureDescription",

@@ -33,7 +33,7 @@ from fmus import build
 from fmus.controller import maglev_controller_model as ctl
 from fmus.guideway import maglev_guideway_model as gw
 from fmus.vehicle import maglev_vehicle_model as veh
-from orchestrator.master import unpack_fmu
+from orchestrator.fmu_unit import unpack_fmu
 
 ROOT = Path(__file__).resolve().parents[1]
 DT = 1e-3

@@ -21,10 +21,11 @@ import pytest
 
 pytest.importorskip("libcosimpy")
 
-from orchestrator.master import run_cosim, system_for_scenario  # noqa: E402
+from orchestrator.master import run_cosim  # noqa: E402
 from orchestrator.monolithic import run_monolithic  # noqa: E402
 from orchestrator.scenario import Scenario, load_scenario  # noqa: E402
 from orchestrator.ssp import export_ssp, run_outputs_after_step  # noqa: E402
+from orchestrator.system import system_for_scenario  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 STEP_S = 1e-3
@@ -62,7 +63,7 @@ def run_libcosim_in_subprocess(n_steps: int, out: Path, ssp: Path | None = None)
     code = (
         "import json, sys, numpy as np\n"
         "from tests.test_libcosim import fig7_two_seconds, RECORD, STEP_S\n"
-        "from orchestrator.master import system_for_scenario\n"
+        "from orchestrator.system import system_for_scenario\n"
         "from orchestrator.ssp import simulate_with_libcosim\n"
         "n, out, ssp = int(sys.argv[1]), sys.argv[2], sys.argv[3] or None\n"
         "system = None if ssp else system_for_scenario(fig7_two_seconds())\n"

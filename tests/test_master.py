@@ -17,19 +17,13 @@ import pytest
 
 from orchestrator.cli import main
 from orchestrator.compare import largest_differences
-from orchestrator.master import (
-    Connection,
-    CosimError,
-    FmuFailure,
-    UnitSpec,
-    exchange_plan,
-    run_cosim,
-    system_for_scenario,
-    unpack_fmu,
-)
+from orchestrator.exchange import exchange_plan
+from orchestrator.fmu_unit import CosimError, FmuFailure, unpack_fmu
+from orchestrator.master import run_cosim
 from orchestrator.monolithic import run_monolithic
 from orchestrator.results import EXIT_DIVERGED, EXIT_ERROR
 from orchestrator.scenario import Scenario, load_scenario
+from orchestrator.system import Connection, UnitSpec, system_for_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 SHORT = {"run": {"run_length_m": 60.0}, "guideway": {"n_spans": 3, "monitor_span": 1}}

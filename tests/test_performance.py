@@ -274,7 +274,7 @@ def test_cosim_batched_exchange_matches_the_straightforward_one(monkeypatch: pyt
     """The master's batched exchange (one getReal/setReal per transfer, sampled outputs read
     with it, outputs reused and sets deferred in the Gauss-Seidel pass) against the
     straightforward one: every connection group moved on its own, every output re-read."""
-    from orchestrator import master
+    from orchestrator import fmu_unit, master
 
     class Plain(master.CoSimulation):
         def exchange(self) -> dict[int, np.ndarray]:
@@ -310,9 +310,9 @@ def test_cosim_batched_exchange_matches_the_straightforward_one(monkeypatch: pyt
                 self._set_secant_rates(start_values, end, h, None)
             return None
 
-    fast_get = master.FmuUnit.get
+    fast_get = fmu_unit.FmuUnit.get
 
-    def uncached_get(self: master.FmuUnit, refs: list[int]) -> np.ndarray:
+    def uncached_get(self: fmu_unit.FmuUnit, refs: list[int]) -> np.ndarray:
         self._read = None  # every read goes to the FMU
         return fast_get(self, refs)
 
@@ -322,7 +322,7 @@ def test_cosim_batched_exchange_matches_the_straightforward_one(monkeypatch: pyt
         fast = master.run_cosim(sc, progress=False, **kwargs)
         with monkeypatch.context() as m:
             m.setattr(master, "CoSimulation", Plain)
-            m.setattr(master.FmuUnit, "get", uncached_get)
+            m.setattr(fmu_unit.FmuUnit, "get", uncached_get)
             plain = master.run_cosim(sc, progress=False, **kwargs)
         assert np.array_equal(fast.time, plain.time)
         for key, values in plain.channels.items():

@@ -23,10 +23,12 @@ from fmus.build import ensure_fmus, validate
 from fmus.controller_pid import maglev_pid_controller_model as pid
 from fmus.vehicle import maglev_vehicle_model as veh
 from orchestrator.cli import main
-from orchestrator.master import CosimError, UnitSpec, run_cosim, system_for_scenario
+from orchestrator.fmu_unit import CosimError
+from orchestrator.master import run_cosim
 from orchestrator.results import EXIT_BAD_INPUT
 from orchestrator.scenario import Scenario, load_scenario
 from orchestrator.ssp import export_ssp
+from orchestrator.system import UnitSpec, system_for_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -18,9 +18,9 @@ import numpy as np
 import pytest
 
 from orchestrator.cli import main
-from orchestrator.master import default_connections, scenario_parameters, system_for_scenario
 from orchestrator.scenario import Scenario
 from orchestrator.ssp import NS, export_ssp, fmpy_parameter_set, run_outputs_after_step
+from orchestrator.system import default_connections, scenario_parameters, system_for_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 SHORT = {"run": {"run_length_m": 60.0}, "guideway": {"n_spans": 3, "monitor_span": 1}}

@@ -1,0 +1,157 @@
+"""The coupled system: which FMU plays which part, its parameters, and the wiring.
+
+A :class:`SystemDescription` names the units (FMU path and parameter values), the
+:class:`Connection` s between their variables and the order Gauss-Seidel steps them.
+:func:`system_for_scenario` makes the standard system of a scenario (our three FMUs, or a
+user's controller FMU), :func:`scenario_parameters` the FMU parameter values of a scenario.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from orchestrator.fmu_unit import CosimError
+from orchestrator.scenario import Scenario
+
+N_MAGNETS, N_CIRCUITS, N_BOGIES = 16, 8, 4
+
+
+@dataclass(frozen=True)
+class Connection:
+    """``src_unit.src_var`` (an output) feeds ``dst_unit.dst_var`` (an input).
+
+    ``rate``, if given, names the input of ``dst_unit`` that takes the time rate of this
+    signal (e.g. ``wdot_magnet[3]`` for ``w_magnet[3]``); the Gauss-Seidel scheme and the
+    corrector passes set it to the secant rate of the source over the step.
+    ``rate_src`` names the source's own output for that rate, exchanged at communication
+    points (``None``: the rate input is left at 0 by Jacobi, i.e. the signal is held).
+    """
+
+    src_unit: str
+    src_var: str
+    dst_unit: str
+    dst_var: str
+    rate: str | None = None
+    rate_src: str | None = None
+
+
+@dataclass
+class UnitSpec:
+    path: Path
+    parameters: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class SystemDescription:
+    """Which FMU is which unit, their parameters and the connections between them."""
+
+    units: dict[str, UnitSpec]
+    connections: list[Connection]
+    step_order: list[str]  # order in which Gauss-Seidel steps the units
+
+
+def array_names(name: str, n: int) -> list[str]:
+    return [f"{name}[{i + 1}]" for i in range(n)]
+
+
+def default_connections(controller_rates: bool = True) -> list[Connection]:
+    """The wiring of docs/interface.md: surface -> vehicle -> controller -> vehicle -> guideway."""
+    conns: list[Connection] = []
+    for name, rate, n in (("w_magnet", "wdot_magnet", N_MAGNETS), ("w_sensor", "wdot_sensor", N_CIRCUITS)):
+        for v, r in zip(array_names(name, n), array_names(rate, n)):
+            conns.append(Connection("guideway", v, "vehicle", v, rate=r, rate_src=r))
+    for v, r in zip(array_names("force", N_MAGNETS), array_names("force_rate", N_MAGNETS)):
+        conns.append(Connection("vehicle", v, "guideway", v, rate=r, rate_src=r))
+    for i in range(N_CIRCUITS):
+        acc, gap = f"acc[{i + 1}]", f"gap[{i + 1}]"
+        if controller_rates:
+            conns.append(Connection("vehicle", acc, "controller", acc, rate=f"acc_rate[{i + 1}]"))
+            conns.append(Connection("vehicle", gap, "controller", gap, rate=f"gap_rate[{i + 1}]", rate_src=f"gap_rate[{i + 1}]"))
+        else:
+            conns.append(Connection("vehicle", acc, "controller", acc))
+            conns.append(Connection("vehicle", gap, "controller", gap))
+        conns.append(Connection("controller", f"voltage[{i + 1}]", "vehicle", f"voltage[{i + 1}]", rate=f"voltage_rate[{i + 1}]"))
+    return conns
+
+
+def scenario_parameters(scenario: Scenario) -> dict[str, dict[str, Any]]:
+    """FMU parameter values of each unit for a scenario (names of docs/interface.md)."""
+    vp, gp, cp = scenario.vehicle_params(), scenario.guideway_params(), scenario.controller_params()
+    irr = scenario.values["irregularity"]
+    m = vp.matrices
+    # the vehicle integrates with sub-steps no longer than the scenario's time step
+    max_substep = scenario.time_step_s
+    vehicle = {
+        "car_mass": vp.car_mass_kg,
+        "car_pitch_inertia": vp.car_pitch_inertia_kgm2,
+        "bogie_mass": vp.bogie_mass_kg,
+        "bogie_pitch_inertia": vp.bogie_pitch_inertia_kgm2,
+        "spring_stiffness": vp.spring_stiffness_n_m,
+        "spring_damping": vp.spring_damping_ns_m,
+        "coil_turns": vp.coil_turns,
+        "pole_area": vp.pole_area_m2,
+        "i0": vp.nominal_current_a,
+        "z0": vp.nominal_gap_m,
+        "R": vp.resistance_ohm,
+        "em_model": vp.em_model,
+        "speed": scenario.speed_m_s,
+        "x_car0": scenario.start_x_m,
+        "max_substep": max_substep,
+    }
+    if irr["file"] is not None:
+        profile, scale = str(scenario.resolve(irr["file"]).resolve()), irr["scale"]
+    else:
+        profile, scale = irr["profile"].upper() if irr["profile"].lower() != "none" else "none", irr["scale"]
+    guideway = {
+        "span_length": gp.span_length_m,
+        "n_spans": gp.n_spans,
+        "n_modes": gp.n_modes,
+        "mass_per_length": gp.mass_per_length_kg_m,
+        "first_frequency": gp.first_frequency_hz,
+        "deflection_ratio": 0,
+        "damping_ratio": gp.damping_ratio,
+        "rigid": gp.rigid,
+        "monitor_span": gp.monitor_span + 1,
+        "profile": profile,
+        "profile_scale": scale,
+        "fade_in_length": irr["fade_in_m"],
+        "speed": scenario.speed_m_s,
+        "x_car0": scenario.start_x_m,
+        "max_substep": max_substep,
+    }
+    guideway.update({f"x_magnet_rel[{k + 1}]": float(x) for k, x in enumerate(m.magnet_x_m)})
+    guideway.update({f"x_sensor_rel[{c + 1}]": float(x) for c, x in enumerate(m.sensor_x_m)})
+    controller = dict(cp.__dict__)
+    return {"vehicle": vehicle, "guideway": guideway, "controller": controller}
+
+
+BUILT_CONTROLLERS = {"pid": "pid_controller"}  # [cosim] controller_fmu names of our own FMUs (fmus/build.py SPECS)
+
+
+def system_for_scenario(scenario: Scenario, fmu_dir: Path | None = None) -> SystemDescription:
+    """The standard system: our three FMUs (built on first use), or a user's controller
+    FMU named in ``[cosim] controller_fmu`` (its parameters are left at their defaults);
+    ``controller_fmu = "pid"`` names our built PID controller FMU."""
+    from fmus.build import CORE_FMUS, ensure_fmus
+
+    user_controller = scenario.values["cosim"]["controller_fmu"]
+    built = (*CORE_FMUS, BUILT_CONTROLLERS[user_controller]) if user_controller in BUILT_CONTROLLERS else CORE_FMUS
+    paths = ensure_fmus(fmu_dir, built)
+    params = scenario_parameters(scenario)
+    controller_path = paths["controller"]
+    if user_controller in BUILT_CONTROLLERS:
+        controller_path = paths[BUILT_CONTROLLERS[user_controller]]
+        params["controller"] = {}
+    elif user_controller is not None:
+        controller_path = scenario.resolve(user_controller)
+        if not controller_path.is_file():
+            raise CosimError(f"[cosim] controller_fmu = {user_controller!r}: no such FMU file ({controller_path})")
+        params["controller"] = {}
+    units = {
+        "guideway": UnitSpec(paths["guideway"], params["guideway"]),
+        "vehicle": UnitSpec(paths["vehicle"], params["vehicle"]),
+        "controller": UnitSpec(controller_path, params["controller"]),
+    }
+    return SystemDescription(units=units, connections=default_connections(), step_order=["guideway", "vehicle", "controller"])
