@@ -95,12 +95,12 @@ def cmd_run(args: argparse.Namespace) -> int:
 def _print_summary(summary: dict, out: Path) -> None:
     keys = [
         ("status", "", 1),
-        ("airgap_min_mm", "mm", 1),
-        ("airgap_max_mm", "mm", 1),
-        ("carbody_acc_max", "m/s^2", 1),
-        ("bogie_acc_max", "m/s^2", 1),
-        ("current_max_a", "A", 1),
-        ("voltage_max_v", "V", 1),
+        ("airgap_dev_min_mm", "mm", 1),
+        ("airgap_dev_max_mm", "mm", 1),
+        ("carbody_acc_max_m_s2", "m/s^2", 1),
+        ("bogie_acc_max_m_s2", "m/s^2", 1),
+        ("current_dev_max_a", "A", 1),
+        ("voltage_dev_max_v", "V", 1),
         ("deflection_max_mm", "mm", 1),
         ("daf_deflection", "", 1),
         ("wall_time_s", "s", 1),

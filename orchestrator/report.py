@@ -30,10 +30,10 @@ Row = dict[str, Any]
 
 # (column, label) of the four responses of Figs. 9 and 11; air gap is the largest |dz|
 RESPONSES = [
-    ("airgap", "air gap |dz| [mm]", "airgap_absmax_mm", "airgap_rms_mm"),
-    ("carbody", "car body acc. [m/s²]", "carbody_acc_max", "carbody_acc_rms"),
-    ("current", "current dev. [A]", "current_max_a", "current_rms_a"),
-    ("voltage", "voltage dev. [V]", "voltage_max_v", "voltage_rms_v"),
+    ("airgap", "air gap |dz| [mm]", "airgap_dev_absmax_mm", "airgap_dev_rms_mm"),
+    ("carbody", "car body acc. [m/s²]", "carbody_acc_max_m_s2", "carbody_acc_rms_m_s2"),
+    ("current", "current dev. [A]", "current_dev_max_a", "current_dev_rms_a"),
+    ("voltage", "voltage dev. [V]", "voltage_dev_max_v", "voltage_dev_rms_v"),
 ]
 SPEED = "run.speed_kmh"
 EM = "run.em_model"
@@ -63,8 +63,8 @@ def load_rows(sweeps_dir: Path, name: str) -> list[Row] | None:
         return None
     rows = read_sweep_csv(path)
     for row in rows:
-        lo, hi = row.get("airgap_min_mm"), row.get("airgap_max_mm")
-        row["airgap_absmax_mm"] = max(abs(lo), abs(hi)) if lo is not None and hi is not None else None
+        lo, hi = row.get("airgap_dev_min_mm"), row.get("airgap_dev_max_mm")
+        row["airgap_dev_absmax_mm"] = max(abs(lo), abs(hi)) if lo is not None and hi is not None else None
     return rows
 
 
@@ -290,10 +290,10 @@ def findings_fig7(rows: list[Row] | None, results: list[Any] | None) -> list[Fin
         return [Finding("Fig. 7", "linear vs nonlinear at 300 km/h, KIMM02, ratio 3000", "-", "no data")]
     lin, non = (select(rows, run__em_model=em)[0] for em in ("linear", "nonlinear"))
     metrics = {
-        "air gap": "airgap_absmax_mm",
-        "car body acc.": "carbody_acc_max",
-        "bogie acc.": "bogie_acc_max",
-        "current": "current_max_a",
+        "air gap": "airgap_dev_absmax_mm",
+        "car body acc.": "carbody_acc_max_m_s2",
+        "bogie acc.": "bogie_acc_max_m_s2",
+        "current": "current_dev_max_a",
         "deflection": "deflection_max_mm",
     }
     diffs = {name: rel_diff(non[m], lin[m]) for name, m in metrics.items()}
@@ -314,14 +314,14 @@ def findings_fig7(rows: list[Row] | None, results: list[Any] | None) -> list[Fin
             "Fig. 7",
             "nonlinear maxima slightly lower than linear ones, except the voltage",
             f"nonlinear lower for {len(lower)} of {len(metrics)} peaks ({', '.join(lower) or 'none'}); "
-            f"voltage nonlinear/linear = {non['voltage_max_v'] / lin['voltage_max_v']:.2f}",
+            f"voltage nonlinear/linear = {non['voltage_dev_max_v'] / lin['voltage_dev_max_v']:.2f}",
             "reproduced"
-            if len(lower) == len(metrics) and non["voltage_max_v"] > lin["voltage_max_v"]
+            if len(lower) == len(metrics) and non["voltage_dev_max_v"] > lin["voltage_dev_max_v"]
             else ("partly" if lower else "not reproduced"),
             _reasons("roughness"),
         )
     )
-    ratio = non["voltage_max_v"] / lin["voltage_max_v"]
+    ratio = non["voltage_dev_max_v"] / lin["voltage_dev_max_v"]
     where = ""
     if results:
         _v, at_v = _peak_location(results[1], "voltage", "abs")
@@ -331,8 +331,8 @@ def findings_fig7(rows: list[Row] | None, results: list[Any] | None) -> list[Fin
         Finding(
             "Fig. 7",
             "nonlinear peak voltage about 1.33 x the linear one, at ~10 m where the gap is smallest",
-            f"nonlinear / linear peak voltage = {ratio:.2f} (linear {lin['voltage_max_v']:.1f} V, "
-            f"nonlinear {non['voltage_max_v']:.1f} V){where}",
+            f"nonlinear / linear peak voltage = {ratio:.2f} (linear {lin['voltage_dev_max_v']:.1f} V, "
+            f"nonlinear {non['voltage_dev_max_v']:.1f} V){where}",
             "reproduced" if ratio >= 1.2 else ("partly" if ratio > 1.0 else "not reproduced"),
             "" if ratio >= 1.2 else _reasons("roughness", "controller", "geometry"),
         )
@@ -345,10 +345,10 @@ def findings_fig8(rows: list[Row] | None) -> list[Finding]:
         return [Finding("Fig. 8", "KIMM03: linear stable, nonlinear diverges", "-", "no data")]
     lin, non = (select(rows, run__em_model=em)[0] for em in ("linear", "nonlinear"))
     text = (
-        f"linear: {lin['status']} (smallest gap {fmt(lin['airgap_min_mm'])} mm); "
-        f"nonlinear: {non['status']} (smallest gap {fmt(non['airgap_min_mm'])} mm"
+        f"linear: {lin['status']} (smallest gap {fmt(lin['airgap_dev_min_mm'])} mm); "
+        f"nonlinear: {non['status']} (smallest gap {fmt(non['airgap_dev_min_mm'])} mm"
         + (f", diverged at {non['diverged_at_m']:.1f} m" if non["status"] == "diverged" else "")
-        + f"); nonlinear / linear peak voltage = {non['voltage_max_v'] / lin['voltage_max_v']:.2f}"
+        + f"); nonlinear / linear peak voltage = {non['voltage_dev_max_v'] / lin['voltage_dev_max_v']:.2f}"
     )
     reproduced = lin["status"] == "ok" and non["status"] == "diverged"
     return [
@@ -443,7 +443,7 @@ def _amplification_finding(rows: list[Row]) -> list[Finding]:
         lin = by_speed(ok(select(rows, guideway__deflection_ratio=ratio, run__em_model="linear")))
         non = by_speed(ok(select(rows, guideway__deflection_ratio=ratio, run__em_model="nonlinear")))
         for v in sorted(set(lin) & set(non)):
-            pairs.append((non[v]["voltage_max_v"] / lin[v]["voltage_max_v"], non[v]["airgap_min_mm"], ratio, v))
+            pairs.append((non[v]["voltage_dev_max_v"] / lin[v]["voltage_dev_max_v"], non[v]["airgap_dev_min_mm"], ratio, v))
     if len(pairs) < 3:
         return []
     worst = max(pairs)
@@ -540,7 +540,7 @@ def findings_fig11(rows: list[Row] | None) -> list[Finding]:
         return [Finding("Fig. 11", "responses vs speed for each z0", "-", "no data")]
     out = []
     spreads = {}
-    for metric in ("airgap_absmax_mm", "airgap_rms_mm", "carbody_acc_max", "carbody_acc_rms"):
+    for metric in ("airgap_dev_absmax_mm", "airgap_dev_rms_mm", "carbody_acc_max_m_s2", "carbody_acc_rms_m_s2"):
         values = []
         for v in sorted({r[SPEED] for r in rows}):
             at = [r[metric] for r in ok(select(rows, run__speed_kmh=v)) if r.get(metric) is not None]
@@ -556,7 +556,7 @@ def findings_fig11(rows: list[Row] | None) -> list[Finding]:
             "",
         )
     )
-    for metric, word, sign in (("voltage_max_v", "peak voltage falls", -1), ("current_max_a", "peak current rises", +1)):
+    for metric, word, sign in (("voltage_dev_max_v", "peak voltage falls", -1), ("current_dev_max_a", "peak current rises", +1)):
         trend = _trend_with_z0(rows, metric)
         share = float(np.mean([sign * t > TREND_RANK for t in trend])) if trend else float("nan")
         out.append(
@@ -601,7 +601,7 @@ def findings_fig11(rows: list[Row] | None) -> list[Finding]:
 
 def _smallest_total_gap(rows: list[Row]) -> float:
     """Smallest total gap z0 + dz [mm] over ``rows`` (nan if none)."""
-    values = [r["z0_mm"] + r["airgap_min_mm"] for r in rows if r.get("airgap_min_mm") is not None]
+    values = [r["z0_mm"] + r["airgap_dev_min_mm"] for r in rows if r.get("airgap_dev_min_mm") is not None]
     return min(values) if values else float("nan")
 
 
@@ -780,11 +780,11 @@ def _study_section(title: str, rows: list[Row] | None, manifest: Path, figure: s
 
 METRIC_COLUMNS = [
     ("status", "status"),
-    ("airgap_absmax_mm", "max abs. gap dev. [mm]"),
-    ("airgap_rms_mm", "RMS gap [mm]"),
-    ("carbody_acc_max", "max car acc."),
-    ("current_max_a", "max current [A]"),
-    ("voltage_max_v", "max voltage [V]"),
+    ("airgap_dev_absmax_mm", "max abs. gap dev. [mm]"),
+    ("airgap_dev_rms_mm", "RMS gap [mm]"),
+    ("carbody_acc_max_m_s2", "max car acc."),
+    ("current_dev_max_a", "max current [A]"),
+    ("voltage_dev_max_v", "max voltage [V]"),
     ("daf_deflection", "DAF defl."),
     ("sperling_wz", "Sperling Wz"),
     ("iso2631_wrms_m_s2", "ISO a_w [m/s²]"),

@@ -12,8 +12,9 @@ from orchestrator.cli import main
 from orchestrator.results import EXIT_BAD_INPUT, EXIT_DIVERGED, EXIT_OK
 
 SUMMARY_KEYS = (
-    "status engine em_model speed_kmh airgap_min_mm airgap_max_mm airgap_rms_mm carbody_acc_max carbody_acc_rms "
-    "bogie_acc_max current_max_a voltage_max_v deflection_max_mm daf_deflection daf_moment sim_time_s wall_time_s"
+    "status engine em_model speed_kmh airgap_dev_min_mm airgap_dev_max_mm airgap_dev_rms_mm "
+    "carbody_acc_max_m_s2 carbody_acc_rms_m_s2 bogie_acc_max_m_s2 current_dev_max_a voltage_dev_max_v "
+    "deflection_max_mm daf_deflection daf_moment sim_time_s wall_time_s"
 ).split()
 
 
@@ -38,7 +39,7 @@ def test_run_writes_summary_timeseries_and_plot(tmp_path: Path) -> None:
     with (out / "timeseries.csv").open() as fh:
         rows = list(csv.reader(fh))
     header = rows[0]
-    assert header[:2] == ["time_s", "distance_m"] and "airgap_mm[16]" in header and "voltage_v[8]" in header
+    assert header[:2] == ["time_s", "distance_m"] and "airgap_dev_mm[16]" in header and "voltage_dev_v[8]" in header
     assert len(rows) == 1 + 721
     assert (out / "timeseries.png").stat().st_size > 10_000
 

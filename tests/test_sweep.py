@@ -151,12 +151,12 @@ def test_csv_has_parameters_status_metrics_and_divergence(tmp_path: Path) -> Non
     columns = list(next(iter(rows.values())))
     assert columns[:4] == ["run_id", "status", "irregularity.scale", "run.em_model"]
     for metric in (
-        "airgap_max_mm",
-        "airgap_rms_mm",
-        "carbody_acc_max",
-        "carbody_acc_rms",
-        "current_max_a",
-        "voltage_max_v",
+        "airgap_dev_max_mm",
+        "airgap_dev_rms_mm",
+        "carbody_acc_max_m_s2",
+        "carbody_acc_rms_m_s2",
+        "current_dev_max_a",
+        "voltage_dev_max_v",
         "deflection_max_mm",
         "daf_deflection",
         "daf_moment",
