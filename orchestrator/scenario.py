@@ -9,7 +9,6 @@ with a :class:`ScenarioError` that names the key, the value and what is allowed.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import tomllib
 from collections.abc import Callable
@@ -32,6 +31,11 @@ from fmus.vehicle.maglev_vehicle_model import EM_MODELS, VehicleParams
 
 COSIM_SCHEMES = ("gauss-seidel", "jacobi", "jacobi-plain")  # coupling schemes of orchestrator.master
 NOMINAL_I0_PER_Z0 = 15.56 / 8.0  # A/mm: the paper keeps i0 proportional to z0 (Sec. 3.2)
+MAX_SPEED_KMH = 1000.0  # far beyond any maglev (the record is 603 km/h); the paper's studies end at 700
+
+# the scenarios shipped with the project (found wherever the user's current folder is)
+SCENARIOS_DIR = Path(__file__).resolve().parents[1] / "scenarios"
+DEFAULT_SCENARIO_FILE = SCENARIOS_DIR / "fig7_kimm02_300kmh.toml"
 
 
 class ScenarioError(ValueError):
@@ -52,11 +56,23 @@ def _nonneg(v: Any) -> bool:
 
 SCHEMA: dict[str, dict[str, tuple[type | tuple[type, ...], Any, Check | None, str]]] = {
     "run": {
-        "speed_kmh": (float, 300.0, _positive, "a speed > 0 km/h"),
+        "speed_kmh": (
+            float,
+            300.0,
+            lambda v: 0 < v <= MAX_SPEED_KMH,
+            f"a speed in (0, {MAX_SPEED_KMH:g}] km/h (the fastest maglev ran 603 km/h)",
+        ),
         "run_length_m": (float, 750.0, _positive, "a distance > 0 m"),
         "time_step_s": (float, 0.001, lambda v: 0 < v <= 0.01, "a step in (0, 0.01] s"),
         "em_model": (str, "nonlinear", lambda v: v in EM_MODELS, f"one of {list(EM_MODELS)}"),
         "approach_m": (float, 3.0, _nonneg, "a distance >= 0 m from the front magnet to the first span"),
+        "allow_beyond_guideway": (
+            bool,
+            False,
+            None,
+            "true or false; true lets the vehicle run past the last span and the end of the irregularity profile "
+            "(rigid, smooth track there)",
+        ),
     },
     "vehicle": {
         "z0_mm": (float, 8.0, _positive, "a nominal gap > 0 mm"),
@@ -70,8 +86,8 @@ SCHEMA: dict[str, dict[str, tuple[type | tuple[type, ...], Any, Check | None, st
             lambda v: v in DEFLECTION_RATIO_TABLE,
             f"one of Table 4: {sorted(DEFLECTION_RATIO_TABLE)}",
         ),
-        "mass_t_per_m": (float, None, _positive, "a mass per length > 0 t/m (overrides deflection_ratio)"),
-        "first_frequency_hz": (float, None, _positive, "a frequency > 0 Hz (overrides deflection_ratio)"),
+        "mass_t_per_m": (float, None, _positive, "a mass per length > 0 t/m (instead of deflection_ratio)"),
+        "first_frequency_hz": (float, None, _positive, "a frequency > 0 Hz (instead of deflection_ratio)"),
         "n_spans": (int, 30, lambda v: 1 <= v <= 10000, "a whole number of spans in 1..10000"),
         "n_modes": (int, 5, lambda v: 1 <= v <= 50, "a whole number of modes in 1..50"),
         "span_length_m": (float, 25.0, _positive, "a span length > 0 m"),
@@ -86,7 +102,7 @@ SCHEMA: dict[str, dict[str, tuple[type | tuple[type, ...], Any, Check | None, st
             lambda v: v.upper() in {*ROUGHNESS_SCALES, "NONE"},
             f"one of {sorted(ROUGHNESS_SCALES)} or 'none'",
         ),
-        "file": (str, None, None, "a CSV file with columns x_m and z_r_mm, relative to the scenario"),
+        "file": (str, None, None, "a CSV file with columns x_m and z_r_mm, relative to the scenario (instead of profile)"),
         "scale": (float, 1.0, _nonneg, "an amplitude factor >= 0"),
         "fade_in_m": (float, 10.0, _nonneg, "a fade-in length >= 0 m"),
     },
@@ -123,66 +139,141 @@ def _coerce(section: str, key: str, value: Any) -> Any:
     return value
 
 
-@dataclass(frozen=True)
+# keys that describe the same thing another way: giving both is refused, naming both
+CONFLICTS = (
+    (("irregularity", "file"), ("irregularity", "profile")),
+    (("guideway", "deflection_ratio"), ("guideway", "mass_t_per_m")),
+    (("guideway", "deflection_ratio"), ("guideway", "first_frequency_hz")),
+)
+
+
+def _validated(sections: dict[str, Any]) -> tuple[dict[str, dict[str, Any]], frozenset[str]]:
+    """``(values with defaults filled in, the "section.key"s given)``; a key given as None
+    is not given (its default applies)."""
+    values: dict[str, dict[str, Any]] = {s: {k: spec[1] for k, spec in keys.items()} for s, keys in SCHEMA.items()}
+    given: set[str] = set()
+    for section, table in sections.items():
+        if section not in SCHEMA:
+            raise ScenarioError(f"unknown section [{section}]; allowed sections: {list(SCHEMA)} and 'description'")
+        if table is None:
+            continue
+        if not isinstance(table, dict):
+            raise ScenarioError(f"[{section}] must be a table of keys, got {table!r}")
+        for key, value in table.items():
+            if key not in SCHEMA[section]:
+                raise ScenarioError(f"[{section}] unknown key {key!r} = {value!r}; allowed keys: {list(SCHEMA[section])}")
+            if value is None:  # None = not given (the default applies)
+                continue
+            values[section][key] = _coerce(section, key, value)
+            given.add(f"{section}.{key}")
+    for (s1, k1), (s2, k2) in CONFLICTS:
+        if f"{s1}.{k1}" in given and f"{s2}.{k2}" in given:
+            raise ScenarioError(
+                f"[{s1}] {k1} = {values[s1][k1]!r} and [{s2}] {k2} = {values[s2][k2]!r} conflict: they set the same "
+                f"thing two ways; allowed: one of them"
+            )
+    return values, frozenset(given)
+
+
+@dataclass(frozen=True, init=False, repr=False)
 class Scenario:
-    """A validated scenario. ``values[section][key]`` holds every key, defaults filled in."""
+    """A validated scenario. ``values[section][key]`` holds every key, defaults filled in.
+
+    Made from keyword sections, each a dict of keys (the same as a scenario file's tables)::
+
+        Scenario(run={"speed_kmh": 400.0, "run_length_m": 100.0}, guideway={"n_spans": 5})
+
+    or from a file with :func:`load_scenario`. ``base_dir`` resolves relative paths in the
+    scenario (a profile ``file``, a ``controller_fmu``); default: the current folder.
+    Any bad key or value raises a :class:`ScenarioError` that names it.
+    """
 
     values: dict[str, dict[str, Any]]
-    name: str = "scenario"
-    base_dir: Path = field(default_factory=Path.cwd)
-    description: str = ""
+    name: str
+    base_dir: Path
+    description: str
+    given: frozenset[str] = field(compare=False)  # the "section.key"s given explicitly (the rest are defaults)
+
+    def __init__(
+        self, name: str = "scenario", *, description: str = "", base_dir: Path | str | None = None, **sections: Any
+    ) -> None:
+        if not isinstance(description, str):
+            raise ScenarioError(f"description = {description!r}: expected a string")
+        values, given = _validated(sections)
+        self._set(values, name, Path(base_dir) if base_dir is not None else Path.cwd(), description, given)
+        self._check_consistency()
+
+    def _set(self, values: dict, name: str, base_dir: Path, description: str, given: frozenset[str]) -> None:
+        for attr, value in (("values", values), ("name", name), ("base_dir", base_dir), ("description", description)):
+            object.__setattr__(self, attr, value)
+        object.__setattr__(self, "given", given)
 
     # --- construction -----------------------------------------------------------------
     @classmethod
     def from_dict(cls, data: dict[str, Any], name: str = "scenario", base_dir: Path | None = None) -> Scenario:
-        data = dict(data)
-        description = data.pop("description", "")
-        if not isinstance(description, str):
-            raise ScenarioError(f"description = {description!r}: expected a string")
-        values: dict[str, dict[str, Any]] = {s: {k: spec[1] for k, spec in keys.items()} for s, keys in SCHEMA.items()}
-        for section, table in data.items():
-            if section not in SCHEMA:
-                raise ScenarioError(f"unknown section [{section}]; allowed sections: {list(SCHEMA)} and 'description'")
-            if not isinstance(table, dict):
-                raise ScenarioError(f"[{section}] must be a table of keys, got {table!r}")
-            for key, value in table.items():
-                if key not in SCHEMA[section]:
-                    raise ScenarioError(f"[{section}] unknown key {key!r} = {value!r}; allowed keys: {list(SCHEMA[section])}")
-                values[section][key] = _coerce(section, key, value)
-        scenario = cls(values=values, name=name, base_dir=base_dir or Path.cwd(), description=description)
-        scenario._check_consistency()
-        return scenario
+        """A scenario from the tables of a scenario file (``{"run": {...}, ...}``, and ``description``)."""
+        return cls(name=name, base_dir=base_dir, **data)
 
     def with_values(self, **sections: dict[str, Any]) -> Scenario:
-        """A copy with some keys changed, e.g. ``with_values(run={"em_model": "linear"})``."""
-        data: dict[str, Any] = {s: dict(v) for s, v in self.values.items()}
+        """A copy with some keys changed, e.g. ``with_values(run={"em_model": "linear"})``;
+        a key set to None goes back to its default."""
+        data = self.to_dict(explicit=True)
         for section, table in sections.items():
             if section not in SCHEMA:
-                raise ScenarioError(f"unknown section [{section}]")
-            data[section].update(table)
-        # drop Nones so that defaults that depend on other keys are re-derived
-        clean = {s: {k: v for k, v in t.items() if v is not None} for s, t in data.items()}
-        clean["description"] = self.description
-        return Scenario.from_dict(clean, name=self.name, base_dir=self.base_dir)
+                raise ScenarioError(f"unknown section [{section}]; allowed sections: {list(SCHEMA)}")
+            if not isinstance(table, dict):
+                raise ScenarioError(f"[{section}] must be a dict of keys, got {table!r}")
+            data.setdefault(section, {}).update(table)
+        return Scenario.from_dict(data, name=self.name, base_dir=self.base_dir)
+
+    def renamed(self, name: str) -> Scenario:
+        """The same scenario under another name (the name of its output folder)."""
+        copy = object.__new__(Scenario)
+        copy._set(self.values, name, self.base_dir, self.description, self.given)
+        return copy
+
+    def __repr__(self) -> str:
+        explicit = self.to_dict(explicit=True)
+        explicit.pop("description", None)
+        args = ", ".join(f"{s}={t!r}" for s, t in explicit.items())
+        return f"Scenario({self.name!r}{', ' if args else ''}{args})"
 
     def _check_consistency(self) -> None:
-        g, irr = self.values["guideway"], self.values["irregularity"]
+        run, g, irr = self.values["run"], self.values["guideway"], self.values["irregularity"]
         if g["monitor_span"] is not None and g["monitor_span"] > g["n_spans"]:
             raise ScenarioError(f"[guideway] monitor_span = {g['monitor_span']!r}: allowed: a span number in 1..{g['n_spans']}")
         if (g["mass_t_per_m"] is None) != (g["first_frequency_hz"] is None):
             raise ScenarioError("[guideway] mass_t_per_m and first_frequency_hz must be given together (or neither)")
+        step = max(self.time_step_s, self.values["cosim"]["macro_step_s"])
+        if self.run_length_m < self.speed_m_s * step:
+            raise ScenarioError(
+                f"[run] run_length_m = {self.run_length_m!r}: shorter than one step ({step:g} s) at "
+                f"{run['speed_kmh']:g} km/h ({self.speed_m_s * step:.3g} m); allowed: a run of at least one step"
+            )
         if irr["file"] is not None:
             path = self.resolve(irr["file"])
+            if path.is_dir():
+                raise ScenarioError(f"[irregularity] file = {irr['file']!r}: is a folder ({path}); allowed: a CSV file")
             if not path.is_file():
                 raise ScenarioError(f"[irregularity] file = {irr['file']!r}: no such file ({path}); allowed: an existing CSV")
+        if run["allow_beyond_guideway"]:
+            return
+        x_end = self.start_x_m + self.run_length_m + float(self.vehicle_params().matrices.magnet_x_m.max())
+        guideway_end = g["n_spans"] * g["span_length_m"]
+        if not g["rigid"] and x_end > guideway_end + 1e-9:
+            spans = f"{g['n_spans']} span{'s' if g['n_spans'] > 1 else ''} of {g['span_length_m']:g} m"
+            raise ScenarioError(
+                f"[run] run_length_m = {self.run_length_m!r}: the front magnet reaches x = {x_end:.1f} m but the "
+                f"guideway ends at {guideway_end:.1f} m ({spans}); allowed: a run that stays on the guideway "
+                f"(run_length_m <= {guideway_end + run['approach_m']:.1f}), more spans, or [run] allow_beyond_guideway = true"
+            )
         irregularity = self.irregularity()
-        if self.profile_name != "none" and irregularity.scale > 0:
-            x_end = self.start_x_m + self.run_length_m + float(self.vehicle_params().matrices.magnet_x_m.max())
-            if x_end > irregularity.end_m:
-                raise ScenarioError(
-                    f"[run] run_length_m = {self.run_length_m!r}: the front magnet reaches x = {x_end:.1f} m but the "
-                    f"profile ends at {irregularity.end_m:.1f} m; allowed: a run that stays on the profile"
-                )
+        if self.profile_name != "none" and irregularity.scale > 0 and x_end > irregularity.end_m:
+            raise ScenarioError(
+                f"[run] run_length_m = {self.run_length_m!r}: the front magnet reaches x = {x_end:.1f} m but the "
+                f"profile ends at {irregularity.end_m:.1f} m; allowed: a run that stays on the profile, "
+                "or [run] allow_beyond_guideway = true"
+            )
 
     def resolve(self, path: str) -> Path:
         p = Path(path)
@@ -271,21 +362,39 @@ class Scenario:
         x, z, scale = self.irregularity_samples()
         return Irregularity(x, z, scale=scale, fade_in_m=self.values["irregularity"]["fade_in_m"])
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self, explicit: bool = False) -> dict[str, Any]:
+        """The scenario as the tables of a scenario file: every key with a value (defaults
+        included; not the one of two conflicting keys that was not given), or with
+        ``explicit`` only the keys given. ``Scenario.from_dict(s.to_dict())`` equals ``s``."""
         out: dict[str, Any] = {"description": self.description} if self.description else {}
-        out.update({s: {k: v for k, v in t.items() if v is not None} for s, t in self.values.items()})
+        unused = {b if f"{a[0]}.{a[1]}" in self.given else a for a, b in CONFLICTS}
+        unused = {f"{s}.{k}" for s, k in unused}
+        for section, table in self.values.items():
+            keys = {
+                k: v
+                for k, v in table.items()
+                if v is not None and f"{section}.{k}" not in unused and (not explicit or f"{section}.{k}" in self.given)
+            }
+            if keys or not explicit:
+                out[section] = keys
         return out
 
 
 def read_toml(path: str | Path, what: str = "scenario") -> dict[str, Any]:
     """The tables of a TOML file; a missing or malformed file is a ScenarioError naming it."""
     path = Path(path)
+    if path.is_dir():
+        raise ScenarioError(f"{what} file {str(path)!r} is a folder; allowed: a {what} TOML file")
     if not path.is_file():
         raise ScenarioError(f"{what} file {str(path)!r} does not exist")
     try:
         return tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{what} file {str(path)!r} is not valid TOML: {exc}") from None
+    except UnicodeDecodeError:
+        raise ScenarioError(f"{what} file {str(path)!r} is not a text file") from None
+    except OSError as exc:
+        raise ScenarioError(f"{what} file {str(path)!r} cannot be read: {exc.strerror or exc}") from None
 
 
 def load_scenario(path: str | Path) -> Scenario:
@@ -298,4 +407,4 @@ def default_scenario() -> Scenario:
     return Scenario.from_dict({}, name="default")
 
 
-__all__ = ["Scenario", "ScenarioError", "load_scenario", "default_scenario", "SCHEMA", "dataclasses"]
+__all__ = ["Scenario", "ScenarioError", "load_scenario", "default_scenario", "SCHEMA", "DEFAULT_SCENARIO_FILE"]

@@ -184,7 +184,7 @@ def sweep_from_dict(data: dict[str, Any], name: str, base_dir: Path) -> Sweep:
     if not isinstance(inline, dict) or not all(isinstance(t, dict) for t in inline.values()):
         raise ScenarioError(f"[scenario] must hold scenario sections such as [scenario.run], got {inline!r}")
     base = base.with_values(**inline) if inline else base
-    base = Scenario(values=base.values, name=name, base_dir=base.base_dir, description=base.description)
+    base = base.renamed(name)
     engine = data.get("engine")
     if engine is not None and not isinstance(engine, str):
         raise ScenarioError(f"engine = {engine!r}: expected an engine name")

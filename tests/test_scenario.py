@@ -33,7 +33,19 @@ def test_every_shipped_scenario_loads(path: Path) -> None:
 @pytest.mark.parametrize(
     ("data", "words"),
     [
-        ({"run": {"speed_kmh": 0.0}}, ["speed_kmh", "0.0", "> 0"]),
+        ({"run": {"speed_kmh": 0.0}}, ["speed_kmh", "0.0", "(0, 1000] km/h"]),
+        ({"run": {"speed_kmh": 1e6}}, ["speed_kmh", "1000000.0", "(0, 1000] km/h"]),  # issue 13 item 5
+        ({"run": {"run_length_m": 0.05}}, ["run_length_m", "0.05", "shorter than one step", "at least one step"]),
+        (
+            {"guideway": {"n_spans": 5}, "run": {"run_length_m": 400.0}},
+            ["run_length_m", "400.0", "guideway ends at 125.0 m", "allow_beyond_guideway"],
+        ),
+        # conflicting keys name both (issue 13 item 6)
+        ({"irregularity": {"file": "p.csv", "profile": "KIMM03"}}, ["file = 'p.csv'", "profile = 'KIMM03'", "conflict"]),
+        (
+            {"guideway": {"deflection_ratio": 2000, "mass_t_per_m": 3.0, "first_frequency_hz": 5.0}},
+            ["deflection_ratio = 2000", "mass_t_per_m = 3.0", "conflict"],
+        ),
         ({"run": {"speed_kmh": -5}}, ["speed_kmh", "-5"]),
         ({"run": {"speed_kmh": "fast"}}, ["speed_kmh", "'fast'", "number"]),
         ({"vehicle": {"z0_mm": 0}}, ["z0_mm", "0", "> 0"]),
@@ -45,7 +57,7 @@ def test_every_shipped_scenario_loads(path: Path) -> None:
         ({"run": {"em_model": "quadratic"}}, ["em_model", "quadratic", "nonlinear"]),
         ({"irregularity": {"profile": "KIMM09"}}, ["profile", "KIMM09", "KIMM02"]),
         ({"irregularity": {"file": "no/such/profile.csv"}}, ["file", "no/such/profile.csv", "no such file"]),
-        ({"run": {"run_length_m": 5000.0}}, ["run_length_m", "5000.0", "profile ends"]),
+        ({"run": {"run_length_m": 5000.0}, "guideway": {"n_spans": 300}}, ["run_length_m", "5000.0", "profile ends"]),
         ({"guideway": {"n_spans": 3, "monitor_span": 4}}, ["monitor_span", "4", "1..3"]),
     ],
 )
@@ -59,6 +71,8 @@ def test_bad_values_are_rejected_naming_key_and_value(data: dict, words: list[st
 def test_bad_toml_and_missing_file(tmp_path: Path) -> None:
     with pytest.raises(ScenarioError, match="does not exist"):
         load_scenario(tmp_path / "nope.toml")
+    with pytest.raises(ScenarioError, match="is a folder"):  # issue 13 item 9
+        load_scenario(tmp_path)
     bad = tmp_path / "bad.toml"
     bad.write_text("[run]\nspeed_kmh = \n")
     with pytest.raises(ScenarioError, match="not valid TOML"):
@@ -116,3 +130,29 @@ def test_irregularity_fades_in_smoothly_and_is_scaled() -> None:
     h = 1e-5
     fd = (kimm02(xs + h)[0] - kimm02(xs - h)[0]) / (2 * h)
     assert np.allclose(kimm02(xs)[1], fd, atol=1e-7)
+
+
+def test_a_run_may_leave_the_guideway_when_the_scenario_says_so() -> None:
+    """Past the last span (and the profile's end) only with [run] allow_beyond_guideway."""
+    sc = Scenario.from_dict({"guideway": {"n_spans": 1}, "run": {"run_length_m": 40.0, "allow_beyond_guideway": True}})
+    assert sc.run_length_m == 40.0
+    with pytest.raises(ScenarioError, match="allow_beyond_guideway"):
+        Scenario.from_dict({"run": {"run_length_m": 5000.0}, "guideway": {"n_spans": 300}})  # past the profile
+    Scenario.from_dict({"run": {"run_length_m": 5000.0, "allow_beyond_guideway": True}, "guideway": {"n_spans": 300}})
+    Scenario.from_dict({"run": {"run_length_m": 400.0}, "guideway": {"n_spans": 5, "rigid": True}})  # nothing to leave
+
+
+def test_keyword_sections_with_values_and_round_trip() -> None:
+    """Scenario(...) from keyword sections; with_values keeps what was given; to_dict round-trips."""
+    sc = Scenario("mine", run={"speed_kmh": 400.0}, guideway={"mass_t_per_m": 3.0, "first_frequency_hz": 5.0})
+    assert sc.values["run"]["speed_kmh"] == 400.0 and sc.guideway_params().first_frequency_hz == 5.0
+    assert Scenario.from_dict(sc.to_dict(), name="mine", base_dir=sc.base_dir) == sc
+    # the default deflection ratio is not 'given': a girder by mass and frequency does not conflict with it
+    girder = Scenario().with_values(guideway={"mass_t_per_m": 3.0, "first_frequency_hz": 5.0})
+    assert girder.guideway_params().mass_per_length_kg_m == 3000.0
+    assert "deflection_ratio" not in girder.to_dict()["guideway"]
+    back = girder.with_values(guideway={"mass_t_per_m": None, "first_frequency_hz": None, "deflection_ratio": 2000})
+    assert back.guideway_params().first_frequency_hz == 4.41
+    with pytest.raises(ScenarioError, match="unknown section"):
+        Scenario(runn={"speed_kmh": 300.0})
+    assert "speed_kmh" in repr(sc) and "mine" in repr(sc)

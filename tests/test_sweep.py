@@ -182,7 +182,14 @@ def test_csv_has_parameters_status_metrics_and_divergence(tmp_path: Path) -> Non
 def test_daf_of_a_slow_crossing_is_close_to_one() -> None:
     scenario = Scenario.from_dict(
         {
-            "run": {"speed_kmh": 10.0, "run_length_m": 40.0, "approach_m": 3.0, "em_model": "linear"},
+            # the whole vehicle crosses the one span, so it runs past it (onto rigid track)
+            "run": {
+                "speed_kmh": 10.0,
+                "run_length_m": 40.0,
+                "approach_m": 3.0,
+                "em_model": "linear",
+                "allow_beyond_guideway": True,
+            },
             "guideway": {"n_spans": 1, "monitor_span": 1, "deflection_ratio": 3000},
             "irregularity": {"profile": "none"},
         }
