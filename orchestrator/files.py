@@ -13,9 +13,12 @@ option and the path, not a lost run.
 
 from __future__ import annotations
 
+import io
+import json
 import os
 import uuid
 from pathlib import Path
+from typing import Any
 
 from orchestrator.scenario import ScenarioError
 
@@ -67,3 +70,19 @@ def prepare_output_file(path: Path | str, option: str = "--out") -> Path:
         raise ScenarioError(f"{option} {str(path)!r}: is a folder; allowed: a file name, e.g. {str(path / 'maglev.ssp')!r}")
     prepare_output_dir(path.parent if str(path.parent) else Path("."), option=f"{option} {str(path)!r}: its folder")
     return path
+
+
+def parquet_bytes(frame: Any, metadata: dict[str, Any] | None = None) -> bytes:
+    """A pandas DataFrame as Parquet (pyarrow), with ``metadata`` as JSON under the file's
+    key ``maglev``; a ScenarioError saying how to install pyarrow when it is missing."""
+    try:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+    except ImportError:
+        raise ScenarioError("Parquet output needs pyarrow: pip install 'maglev-cosim[parquet]'") from None
+    table = pa.Table.from_pandas(frame, preserve_index=False)
+    if metadata is not None:
+        table = table.replace_schema_metadata({**(table.schema.metadata or {}), b"maglev": json.dumps(metadata).encode()})
+    buffer = io.BytesIO()
+    pq.write_table(table, buffer)
+    return buffer.getvalue()

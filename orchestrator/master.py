@@ -42,6 +42,7 @@ import numpy as np
 from orchestrator.coupled import Sample
 from orchestrator.exchange import Transfer, check_connections, exchange_plan, transfer_values
 from orchestrator.fmu_unit import CosimError, FmuUnit
+from orchestrator.interrupt import stop_requests
 from orchestrator.results import Divergence, Recorder, RunResult, find_divergence
 from orchestrator.scenario import COSIM_SCHEMES, Scenario
 from orchestrator.system import N_BOGIES, N_CIRCUITS, N_MAGNETS, SystemDescription, array_names, system_for_scenario
@@ -352,22 +353,29 @@ def run_cosim(
     cosim = CoSimulation(system, scheme=scheme, iterations=iterations)
     recorder = Recorder(n + 1)
     divergence: Divergence | None = None
+    interrupted = False
     try:
-        cosim.start(0.0)
-        with tqdm(
-            total=n,
-            desc=f"cosim {scenario.name}",
-            unit="step",
-            disable=(None if progress is None else not progress),
-            mininterval=0.5,
-            leave=False,
-        ) as bar:
+        with (
+            stop_requests() as stop_requested,
+            tqdm(
+                total=n,
+                desc=f"cosim {scenario.name}",
+                unit="step",
+                disable=(None if progress is None else not progress),
+                mininterval=0.5,
+                leave=False,
+            ) as bar,
+        ):
+            cosim.start(0.0)  # a Ctrl-C from here on stops between macro steps (orchestrator.interrupt)
             for step in range(n + 1):
                 t = step * h
                 sample = cosim.communication_point(first=step == 0)
                 recorder.add(t, sample)
                 divergence = find_divergence(t, sample, np.zeros(1), scenario, x_start + speed * t, z0)
                 if divergence is not None or step == n:
+                    break
+                if stop_requested():
+                    interrupted = True
                     break
                 failed = cosim.macro_step(h, t)
                 if failed:  # record the state the failing step left, then stop
@@ -391,4 +399,5 @@ def run_cosim(
         wall_time_s=_time.perf_counter() - t_wall,
         divergence=divergence,
         extra={"macro_step_s": h, "scheme": scheme, "iterations": iterations},
+        interrupted=interrupted,
     )

@@ -13,10 +13,12 @@ rail (total gap <= 0) or any state is non-finite, keeping the data up to that po
 from __future__ import annotations
 
 import time as _time
+from collections.abc import Callable
 
 import numpy as np
 
 from orchestrator.coupled import CoupledSystem, RowRecorder, split_response
+from orchestrator.interrupt import stop_requests
 from orchestrator.results import Divergence, RunResult, find_divergence, surely_fine
 from orchestrator.scenario import Scenario
 
@@ -41,10 +43,12 @@ def run_monolithic(
         raise ValueError(f"solver {solver!r} is not one of {SOLVERS}")
     system = CoupledSystem(scenario)
     t0 = _time.perf_counter()
-    if solver == "rk4":
-        recorder, divergence = _rk4(system, scenario, progress)
-    else:
-        recorder, divergence = _adaptive(system, scenario, rtol, atol)
+    with stop_requests() as stop_requested:  # a Ctrl-C stops between steps (orchestrator.interrupt)
+        if solver == "rk4":
+            recorder, divergence = _rk4(system, scenario, progress, stop_requested)
+        else:
+            recorder, divergence = _adaptive(system, scenario, rtol, atol, stop_requested)
+        interrupted = divergence is None and recorder.n < scenario.n_steps + 1 and stop_requested()
     return RunResult(
         scenario=scenario,
         engine=f"monolithic-{solver}",
@@ -52,6 +56,7 @@ def run_monolithic(
         channels=recorder.channels(),
         wall_time_s=_time.perf_counter() - t0,
         divergence=divergence,
+        interrupted=interrupted,
     )
 
 
@@ -72,7 +77,9 @@ GEOMETRY_BLOCK = 500  # steps whose time-only geometry is computed at once (vect
 KINK_GUARD_S = 1e-9  # [s] stages this close to a support crossing are moved to its proper side
 
 
-def _rk4(system: CoupledSystem, scenario: Scenario, progress: bool | None) -> tuple[RowRecorder, Divergence | None]:
+def _rk4(
+    system: CoupledSystem, scenario: Scenario, progress: bool | None, stop_requested: Callable[[], bool]
+) -> tuple[RowRecorder, Divergence | None]:
     n, h = scenario.n_steps, scenario.time_step_s
     recorder = RowRecorder(system, n + 1)
     y = system.initial_state()
@@ -85,7 +92,7 @@ def _rk4(system: CoupledSystem, scenario: Scenario, progress: bool | None) -> tu
                 block = _plan_block(system, np.arange(step, min(step + GEOMETRY_BLOCK, n) + 1) * h)
             k1, response = system.rates(t, y)  # k1 of this step doubles as the output sample at t
             divergence = _record(system, recorder, scenario, t, y, response)
-            if divergence is not None or step == n:
+            if divergence is not None or step == n or stop_requested():
                 break
             for a, b, starts, ends in block[step - block_start]:
                 y = _rk4_step(system, a, b, y, k1 if a == t else None, starts, ends)
@@ -149,7 +156,9 @@ def _rk4_step(
     return system.rk4_stages(y, h, k1, a + 0.5 * h, b - g if ends_at_kink else b)
 
 
-def _adaptive(system: CoupledSystem, scenario: Scenario, rtol: float, atol: float) -> tuple[RowRecorder, Divergence | None]:
+def _adaptive(
+    system: CoupledSystem, scenario: Scenario, rtol: float, atol: float, stop_requested: Callable[[], bool]
+) -> tuple[RowRecorder, Divergence | None]:
     """DOP853 at tight tolerance, restarted at every support crossing (a kink of the
     right-hand side) so that no step and no dense-output interpolation spans one."""
     from scipy.integrate import solve_ivp
@@ -174,6 +183,8 @@ def _adaptive(system: CoupledSystem, scenario: Scenario, rtol: float, atol: floa
     done = 0  # samples recorded so far
     with np.errstate(all="ignore"):
         for a, b in zip(starts, ends):
+            if stop_requested():  # checked between segments (one span crossing each)
+                break
             if b <= a:
                 continue
             n_in = int(np.searchsorted(t_samples, b, side="right")) - done

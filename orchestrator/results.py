@@ -6,9 +6,11 @@ Both engines (monolithic and co-simulation) fill a :class:`Recorder` with one
 
 from __future__ import annotations
 
+import io
 import json
 import math
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +18,7 @@ import numpy as np
 
 from fmus.guideway import maglev_guideway_model as gw
 from orchestrator.coupled import Sample
+from orchestrator.files import parquet_bytes, write_atomic, write_text_atomic
 from orchestrator.scenario import Scenario
 
 # channel name -> width (1 = scalar per sample)
@@ -70,8 +73,15 @@ class Divergence:
     bogie: int | None = None
 
 
-@dataclass
+@dataclass(repr=False)
 class RunResult:
+    """The time series of one run and what it came to.
+
+    ``time`` [s] and ``channels`` (SI units, :data:`CHANNELS`) hold one sample per output
+    step, up to where the run stopped. A run stops early when it diverged (``divergence``)
+    or was interrupted with Ctrl-C (``interrupted``); ``status`` says which.
+    """
+
     scenario: Scenario
     engine: str
     time: np.ndarray
@@ -79,15 +89,55 @@ class RunResult:
     wall_time_s: float = 0.0
     divergence: Divergence | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+    interrupted: bool = False  # stopped by Ctrl-C (orchestrator.interrupt)
 
     @property
     def status(self) -> str:
-        return "ok" if self.divergence is None else "diverged"
+        """ "ok", "diverged" or "interrupted"."""
+        if self.divergence is not None:
+            return "diverged"
+        return "interrupted" if self.interrupted else "ok"
 
     @property
     def distance(self) -> np.ndarray:
         """Distance travelled by the vehicle [m]."""
         return self.time * self.scenario.speed_m_s
+
+    @cached_property
+    def summary(self) -> dict[str, Any]:
+        """The summary metrics (the keys of ``summary.json``, docs/results.md)."""
+        return summarize(self)
+
+    def to_dataframe(self):
+        """The time series as a pandas DataFrame: index ``time_s``, the columns of
+        ``timeseries.csv`` (docs/results.md)."""
+        import pandas as pd
+
+        names, table = timeseries_table(self)
+        frame = pd.DataFrame(table[:, 1:], columns=names[1:], index=pd.Index(table[:, 0], name=names[0]))
+        frame.attrs["units"] = timeseries_units()
+        return frame
+
+    def plot(self, other: list[RunResult] | None = None, labels: list[str] | None = None):
+        """The Fig. 7 panels vs distance (a matplotlib Figure, shown in a notebook); ``other``:
+        more runs drawn over this one, which stays visible underneath as the reference."""
+        import matplotlib.pyplot as plt
+
+        fig = plt.figure(figsize=FIGURE_SIZE)
+        draw_timeseries(fig, [self, *(other or [])], labels)
+        return fig
+
+    def save(self, out_dir: Path | str, parquet: bool = False) -> dict[str, Any]:
+        """Write what ``maglev run`` writes into ``out_dir`` (``timeseries.csv``,
+        ``timeseries.png``, with ``parquet`` also ``timeseries.parquet``, and ``summary.json``
+        last); returns the summary."""
+        return write_run_outputs(self, Path(out_dir), parquet=parquet)
+
+    def __repr__(self) -> str:
+        return (
+            f"RunResult({self.scenario.name!r}, engine={self.engine!r}, status={self.status!r}, "
+            f"samples={len(self.time)}, sim_time_s={float(self.time[-1]) if len(self.time) else 0.0:g})"
+        )
 
 
 def surely_fine(state: np.ndarray, airgap: np.ndarray, voltage: np.ndarray, nominal_gap_m: float) -> bool:
@@ -138,16 +188,35 @@ def _scaled(v: float | None, factor: float) -> float | None:
     return None if v is None else v * factor
 
 
+DAF_MIN_SAMPLES = 10  # samples with the vehicle on the monitored span for a DAF to mean anything
+
+
+def valid_samples(result: RunResult) -> int:
+    """How many leading samples describe a physical state: all of them, except for a run
+    that diverged, the sample at the divergence and any after it (a magnet through the rail,
+    a non-finite value or a step an FMU discarded)."""
+    n = len(result.time)
+    d = result.divergence
+    if d is None:
+        return n
+    return int(np.searchsorted(result.time, d.time_s - 1e-12, side="left"))
+
+
 def summarize(result: RunResult) -> dict[str, Any]:
-    """Summary metrics of a run (the keys of ``summary.json``).
+    """Summary metrics of a run (the keys of ``summary.json``; docs/results.md).
 
     Air gap values are gap *deviations* dz over all 16 magnets (mm); current and voltage
     are deviations from i0 and R*i0 over all 8 circuits; accelerations are absolute values.
-    DAF = max dynamic / max quasi-static midspan response of the monitored span; it is
-    ``null`` when the run did not take the whole vehicle across that span.
+    The metrics cover the samples of a physical state (:func:`valid_samples`); for a run
+    that stopped because a magnet touched the rail, ``airgap_dev_min_mm`` is ``-z0`` (the gap
+    closed). DAF = max dynamic / max quasi-static midspan response of the monitored span;
+    it is ``null`` where it is not defined: a rigid guideway, a run that did not take the
+    whole vehicle across that span, fewer than :data:`DAF_MIN_SAMPLES` samples on it, or
+    no downward deflection at all.
     """
     sc = result.scenario
-    ch = result.channels
+    n_valid = valid_samples(result)
+    ch = {k: v[:n_valid] for k, v in result.channels.items()}
     gp = sc.guideway_params()
     vp = sc.vehicle_params()
     out: dict[str, Any] = {
@@ -179,9 +248,10 @@ def summarize(result: RunResult) -> dict[str, Any]:
         "sim_time_s": float(result.time[-1]) if len(result.time) else 0.0,
         "wall_time_s": result.wall_time_s,
     }
-    out.update(_comfort(result))
-    crossed = _crossed_monitored_span(result)
-    if crossed and not gp.rigid and out["deflection_max_mm"] is not None:
+    if result.divergence is not None and result.divergence.reason == "contact":
+        out["airgap_dev_min_mm"] = -vp.nominal_gap_m * 1e3  # the gap closed; the sample past it is not physical
+    out.update(_comfort(result.time[:n_valid], ch["carbody_acc"]))
+    if _daf_defined(result, n_valid, out["deflection_max_mm"]):
         static_defl, static_moment = gw.static_midspan_response(vp.matrices.magnet_x_m, vp.static_magnet_force_n, gp)
         out["daf_deflection"] = float(np.nanmax(ch["deflection_mid"]) / static_defl)
         out["daf_moment"] = float(np.nanmax(ch["moment_mid"]) / static_moment)
@@ -201,43 +271,53 @@ def summarize(result: RunResult) -> dict[str, Any]:
     return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in out.items()}
 
 
-def _comfort(result: RunResult) -> dict[str, float | None]:
+def _daf_defined(result: RunResult, n_valid: int, deflection_max_mm: float | None) -> bool:
+    """A DAF needs an elastic girder, the whole vehicle across the monitored span, enough
+    samples while it was on the span, and some downward deflection to divide."""
+    sc = result.scenario
+    gp = sc.guideway_params()
+    if gp.rigid or deflection_max_mm is None or deflection_max_mm <= 0.0 or n_valid == 0:
+        return False
+    x_magnets = sc.vehicle_params().matrices.magnet_x_m
+    car = sc.start_x_m + sc.speed_m_s * result.time[:n_valid]
+    span_start, span_end = gp.monitor_span * gp.span_length_m, (gp.monitor_span + 1) * gp.span_length_m
+    rear = car[-1] + float(x_magnets.min())
+    on_span = (car + float(x_magnets.max()) >= span_start) & (car + float(x_magnets.min()) <= span_end)
+    return bool(rear >= span_end and int(on_span.sum()) >= DAF_MIN_SAMPLES)
+
+
+def _comfort(time_s: np.ndarray, carbody_acc: np.ndarray) -> dict[str, float | None]:
     """Sperling Wz and ISO 2631-1 Wk-weighted RMS [m/s^2] of the car body vertical acceleration."""
     from orchestrator.comfort import ride_comfort
 
-    if len(result.time) < 4:
+    if len(time_s) < 4:
         return {"sperling_wz": None, "iso2631_wrms_m_s2": None}
-    return ride_comfort(result.channels["carbody_acc"], 1.0 / float(np.median(np.diff(result.time))))
-
-
-def _crossed_monitored_span(result: RunResult) -> bool:
-    sc = result.scenario
-    gp = sc.guideway_params()
-    if not len(result.time):
-        return False
-    rear = sc.start_x_m + sc.speed_m_s * float(result.time[-1]) + float(sc.vehicle_params().matrices.magnet_x_m.min())
-    return rear >= (gp.monitor_span + 1) * gp.span_length_m
+    return ride_comfort(carbody_acc, 1.0 / float(np.median(np.diff(time_s))))
 
 
 # --- files -----------------------------------------------------------------------------------
+# channel -> (column name in timeseries.csv, factor from SI to the column's unit, unit)
+COLUMNS: dict[str, tuple[str, float, str]] = {
+    "airgap": ("airgap_dev_mm", 1e3, "mm"),
+    "force": ("magnet_force_kn", 1e-3, "kN"),
+    "sensor_gap": ("sensor_gap_dev_mm", 1e3, "mm"),
+    "sensor_acc": ("sensor_acc_m_s2", 1.0, "m/s^2"),
+    "carbody_acc": ("carbody_acc_m_s2", 1.0, "m/s^2"),
+    "carbody_pitch_acc": ("carbody_pitch_acc_rad_s2", 1.0, "rad/s^2"),
+    "bogie_acc": ("bogie_acc_m_s2", 1.0, "m/s^2"),
+    "current": ("current_dev_a", 1.0, "A"),
+    "voltage": ("voltage_dev_v", 1.0, "V"),
+    "deflection_mid": ("deflection_mid_mm", 1e3, "mm"),
+    "moment_mid": ("moment_mid_knm", 1e-3, "kN m"),
+}
+
+
 def timeseries_columns() -> list[tuple[str, str, float]]:
-    """(column name, channel, factor to the column's unit) of ``timeseries.csv``."""
-    units = {
-        "airgap": ("airgap_dev_mm", 1e3),
-        "force": ("force_kn", 1e-3),
-        "sensor_gap": ("sensor_gap_dev_mm", 1e3),
-        "sensor_acc": ("sensor_acc_m_s2", 1.0),
-        "carbody_acc": ("carbody_acc_m_s2", 1.0),
-        "carbody_pitch_acc": ("carbody_pitch_acc_rad_s2", 1.0),
-        "bogie_acc": ("bogie_acc_m_s2", 1.0),
-        "current": ("current_dev_a", 1.0),
-        "voltage": ("voltage_dev_v", 1.0),
-        "deflection_mid": ("deflection_mid_mm", 1e3),
-        "moment_mid": ("moment_mid_knm", 1e-3),
-    }
+    """(column name, channel, factor to the column's unit) of ``timeseries.csv`` after
+    ``time_s`` and ``distance_m``; a channel of width n gives columns ``name[1]..name[n]``."""
     cols = []
     for key, width in CHANNELS.items():
-        name, factor = units[key]
+        name, factor, _unit = COLUMNS[key]
         if width == 1:
             cols.append((name, key, factor))
         else:
@@ -245,7 +325,15 @@ def timeseries_columns() -> list[tuple[str, str, float]]:
     return cols
 
 
-def write_timeseries_csv(result: RunResult, path: Path) -> None:
+def timeseries_units() -> dict[str, str]:
+    """Column name -> unit of every column of ``timeseries.csv``."""
+    units = {"time_s": "s", "distance_m": "m"}
+    units.update({name: COLUMNS[key][2] for name, key, _ in timeseries_columns()})
+    return units
+
+
+def timeseries_table(result: RunResult) -> tuple[list[str], np.ndarray]:
+    """``(column names, table)`` of ``timeseries.csv``: one row per sample."""
     cols = timeseries_columns()
     table = [result.time, result.distance]
     counters: dict[str, int] = {}
@@ -257,22 +345,35 @@ def write_timeseries_csv(result: RunResult, path: Path) -> None:
             i = counters.get(key, 0)
             table.append(data[:, i] * factor)
             counters[key] = i + 1
-    header = ",".join(["time_s", "distance_m"] + [c[0] for c in cols])
-    np.savetxt(path, np.column_stack(table), delimiter=",", header=header, comments="", fmt="%.8g")
+    return ["time_s", "distance_m"] + [c[0] for c in cols], np.column_stack(table)
+
+
+def write_timeseries_csv(result: RunResult, path: Path) -> None:
+    names, table = timeseries_table(result)
+    text = io.StringIO()
+    np.savetxt(text, table, delimiter=",", header=",".join(names), comments="", fmt="%.8g")
+    write_text_atomic(path, text.getvalue())
+
+
+def write_timeseries_parquet(result: RunResult, path: Path) -> None:
+    """``timeseries.parquet``: the columns of the CSV (full precision), with the units and
+    the summary in the file's metadata (key ``maglev``)."""
+    frame = result.to_dataframe().reset_index()
+    write_atomic(path, parquet_bytes(frame, {"units": timeseries_units(), "summary": result.summary}))
 
 
 def write_summary(summary: dict[str, Any], path: Path) -> None:
-    path.write_text(json.dumps(summary, indent=2) + "\n")
+    write_text_atomic(path, json.dumps(summary, indent=2) + "\n")
 
 
-def plot_timeseries(results: list[RunResult], path: Path, labels: list[str] | None = None) -> None:
-    """Fig. 7 style panels vs distance: front magnet gap, car body acc., midspan
-    deflection, front circuit current, front bogie acc., front circuit voltage."""
-    import matplotlib
+FIGURE_SIZE = (12, 9)
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
+def draw_timeseries(fig: Any, results: list[RunResult], labels: list[str] | None = None) -> None:
+    """Fig. 7 style panels vs distance on ``fig``: front magnet gap, car body acc., midspan
+    deflection, front circuit current, front bogie acc., front circuit voltage. The first
+    run is drawn wide and light underneath, the others thin on top, so that where they agree
+    the first one still shows."""
     labels = labels or [f"{r.engine} {r.scenario.em_model}" for r in results]
     panels = [
         ("airgap", 15, 1e3, "air gap dev. magnet 16 [mm]"),
@@ -282,35 +383,63 @@ def plot_timeseries(results: list[RunResult], path: Path, labels: list[str] | No
         ("bogie_acc", 3, 1.0, "bogie 4 acc. [m/s²]"),
         ("voltage", 7, 1.0, "voltage dev. circuit 8 [V]"),
     ]
-    fig, axes = plt.subplots(3, 2, figsize=(12, 9), sharex=True)
+    axes = fig.subplots(3, 2, sharex=True)
     for ax, (key, col, factor, ylabel) in zip(axes.T.ravel(), panels):
-        for r, label in zip(results, labels):
+        for i, (r, label) in enumerate(zip(results, labels)):
             data = r.channels[key] if col is None else r.channels[key][:, col]
-            ax.plot(r.distance, data * factor, lw=0.8, label=label)
+            style = {"lw": 0.8, "zorder": 2 + i} if i or len(results) == 1 else {"lw": 2.6, "alpha": 0.45, "zorder": 1}
+            ax.plot(r.distance, data * factor, label=label, **style)
         ax.set_ylabel(ylabel)
         ax.grid(True, alpha=0.3)
     for ax in axes[-1]:
         ax.set_xlabel("distance travelled [m]")
     sc = results[0].scenario
     title = f"{sc.name}: {sc.values['run']['speed_kmh']:g} km/h, profile {sc.profile_name}"
-    if any(r.divergence for r in results):
-        title += (
-            "  (diverged: "
-            + ", ".join(f"{lab} at {r.divergence.distance_m:.1f} m" for r, lab in zip(results, labels) if r.divergence)
-            + ")"
-        )
+    stopped = [
+        f"{lab} diverged at {r.divergence.distance_m:.1f} m" if r.divergence else f"{lab} interrupted at {r.distance[-1]:.1f} m"
+        for r, lab in zip(results, labels)
+        if r.divergence or r.interrupted
+    ]
+    if stopped:
+        title += "  (" + ", ".join(stopped) + ")"
     fig.suptitle(title)
     axes[0, 0].legend(loc="best", fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
-def write_run_outputs(result: RunResult, out_dir: Path) -> dict[str, Any]:
-    """Write summary.json, timeseries.csv and timeseries.png into ``out_dir``."""
+def timeseries_figure(results: list[RunResult], labels: list[str] | None = None) -> Any:
+    """A Figure of :func:`draw_timeseries` outside pyplot (no GUI backend, nothing shown)."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=FIGURE_SIZE)
+    draw_timeseries(fig, results, labels)
+    return fig
+
+
+def write_figure(fig: Any, path: Path, dpi: int = 110) -> None:
+    """Save a matplotlib figure as PNG via a temporary file and a rename."""
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=dpi)
+    write_atomic(path, buffer.getvalue())
+
+
+def plot_timeseries(results: list[RunResult], path: Path, labels: list[str] | None = None) -> None:
+    """Write the panels of :func:`draw_timeseries` to the PNG file ``path``."""
+    write_figure(timeseries_figure(results, labels), path)
+
+
+RUN_FILES = ("timeseries.csv", "timeseries.png", "summary.json")  # what `maglev run` writes (summary last)
+
+
+def write_run_outputs(result: RunResult, out_dir: Path, parquet: bool = False) -> dict[str, Any]:
+    """Write timeseries.csv, (timeseries.parquet,) timeseries.png and, last, summary.json
+    into ``out_dir``, each whole or not at all: a summary.json beside them means they are
+    complete."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    summary = summarize(result)
-    write_summary(summary, out_dir / "summary.json")
+    summary = result.summary
     write_timeseries_csv(result, out_dir / "timeseries.csv")
+    if parquet:
+        write_timeseries_parquet(result, out_dir / "timeseries.parquet")
     plot_timeseries([result], out_dir / "timeseries.png")
+    write_summary(summary, out_dir / "summary.json")
     return summary
