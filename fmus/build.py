@@ -348,25 +348,6 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--only", nargs="+", choices=list(SPECS), help="build only these FMUs")
 
 
-def cmd_build(args: argparse.Namespace) -> int:
-    """Build, then validate with fmpy; exit 1 if any FMU has a validation problem."""
-    paths = build_all(Path(args.out) if args.out else None, args.only)
-    status = 0
-    for key, problems in validate(paths).items():
-        print(f"{key:10s} {paths[key]}  {'valid' if not problems else 'INVALID'}")
-        for problem in problems:
-            print(f"  {problem}", file=sys.stderr)
-            status = 1
-    return status
-
-
-def add_build_parser(sub: Any) -> None:
-    """Register ``maglev build`` on the command line's subparsers."""
-    parser = sub.add_parser("build", help="build the vehicle, guideway and controller FMUs (FMI 2.0 co-simulation)")
-    _add_arguments(parser)
-    parser.set_defaults(func=cmd_build)
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m fmus.build", description=__doc__.splitlines()[0])
     _add_arguments(parser)

@@ -1,7 +1,10 @@
-"""The ``maglev`` command line.
+"""The ``maglev`` command line: each command checks its input and output paths, calls the
+Python API (:mod:`maglev`, the same path as scripts and notebooks) and says what it wrote.
 
-Exit codes: 0 ok, 1 unexpected error, 2 bad input (scenario, option, FMU interface),
-3 the run diverged (a magnet touched the rail or the state became non-finite).
+Exit codes: 0 ok, 1 unexpected error (or an FMU that failed during the run), 2 bad input
+(scenario, option, FMU interface, a path that cannot be written), 3 the run diverged (a
+magnet touched the rail or the state became non-finite), 130 interrupted (Ctrl-C; a run
+keeps and writes what it computed, marked as interrupted).
 """
 
 from __future__ import annotations
@@ -9,33 +12,217 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import Any
 
 from fmus.vehicle.maglev_vehicle_model import EM_MODELS
 from orchestrator import engines
-from orchestrator.results import EXIT_BAD_INPUT, EXIT_DIVERGED, EXIT_ERROR, EXIT_OK, write_run_outputs
-from orchestrator.scenario import COSIM_SCHEMES, Scenario, ScenarioError, load_scenario
+from orchestrator.results import EXIT_BAD_INPUT, EXIT_DIVERGED, EXIT_ERROR, EXIT_OK
+from orchestrator.scenario import COSIM_SCHEMES, DEFAULT_SCENARIO_FILE, SCENARIOS_DIR, Scenario, ScenarioError
 
-DEFAULT_SCENARIO = Path("scenarios") / "fig7_kimm02_300kmh.toml"
+EXIT_INTERRUPTED = 130  # 128 + SIGINT, as shells report it
+DEFAULT_SCENARIO = DEFAULT_SCENARIO_FILE  # found wherever the current folder is
+DEFAULT_STABILITY_FILE = SCENARIOS_DIR / "sweeps" / "stability.toml"
+
+
+def _api():
+    import maglev
+
+    return maglev
+
+
+def _cosim_options(args: argparse.Namespace) -> dict[str, Any]:
+    return {
+        "scheme": getattr(args, "scheme", None),
+        "macro_step_s": getattr(args, "macro_step", None),
+        "iterations": getattr(args, "iterations", None),
+    }
 
 
 def _load(path: str, em: str | None, args: argparse.Namespace | None = None) -> Scenario:
     """The scenario file with the command line's overrides applied (and validated)."""
-    scenario = load_scenario(path)
-    if em is not None:
-        scenario = scenario.with_values(run={"em_model": em})
-    cosim = {}
-    for option, key in (("scheme", "scheme"), ("macro_step", "macro_step_s"), ("iterations", "iterations")):
-        value = getattr(args, option, None) if args is not None else None
-        if value is not None:
-            cosim[key] = value
-    if cosim:
-        scenario = scenario.with_values(cosim=cosim)
-    return scenario
+    from maglev.api import _with_options
+
+    return _with_options(_api().load(path), em, **(_cosim_options(args) if args is not None else {}))
+
+
+def _progress(args: argparse.Namespace) -> bool | None:
+    return False if args.quiet else None
+
+
+def _exit_code(status: str) -> int:
+    return {"ok": EXIT_OK, "diverged": EXIT_DIVERGED, "interrupted": EXIT_INTERRUPTED}.get(status, EXIT_ERROR)
+
+
+def _note_compilation() -> None:
+    """Say so before a run spends its first seconds compiling (the user would see nothing)."""
+    from fmus.maglev_fmu_support import jit_cache_is_cold
+
+    if jit_cache_is_cold():
+        print("maglev: first run of this version: compiling the model kernels with numba (~10 s, cached after)", file=sys.stderr)
+
+
+def _text(value: Any, digits: int = 4) -> str:
+    """A value as a user reads it: numbers short, null as 'n/a'."""
+    if value is None:
+        return "n/a"
+    if isinstance(value, float):
+        return f"{value:.{digits}g}"
+    return str(value)
+
+
+# --- run and compare --------------------------------------------------------------------------
+def cmd_run(args: argparse.Namespace) -> int:
+    from orchestrator.files import prepare_output_dir
+
+    engine = args.engine or engines.default_engine()
+    options = _cosim_options(args)
+    _api().api._engine(engine, options)  # an unknown engine, or co-simulation options for another engine
+    scenario = _load(args.scenario, args.em, args)
+    out = prepare_output_dir(Path(args.out) if args.out else Path("results") / scenario.name)
+    if args.parquet:
+        _api().api._require_parquet()
+    print(f"maglev: {engines.describe(scenario, engine)}", file=sys.stderr)
+    _note_compilation()
+    result = _api().run(scenario, engine, progress=_progress(args))
+    summary = result.save(out, parquet=args.parquet)
+    _print_summary(summary, out, args.parquet)
+    if result.interrupted:
+        print(f"maglev: interrupted at t = {result.time[-1]:.3f} s; the results so far are in {out}/", file=sys.stderr)
+    return _exit_code(result.status)
+
+
+SUMMARY_LINES = [
+    ("status", ""),
+    ("airgap_dev_min_mm", "mm"),
+    ("airgap_dev_max_mm", "mm"),
+    ("carbody_acc_max_m_s2", "m/s^2"),
+    ("bogie_acc_max_m_s2", "m/s^2"),
+    ("current_dev_max_a", "A"),
+    ("voltage_dev_max_v", "V"),
+    ("deflection_max_mm", "mm"),
+    ("daf_deflection", ""),
+    ("sim_time_s", "s"),
+    ("wall_time_s", "s"),
+]
+
+
+def _print_summary(summary: dict, out: Path, parquet: bool = False) -> None:
+    for key, unit in SUMMARY_LINES:
+        value = summary.get(key)
+        print(f"  {key:20s} {_text(value)}{f' {unit}' if unit and value is not None else ''}")
+    if summary["status"] == "diverged":
+        magnet = f", magnet {summary['diverged_magnet']}" if summary.get("diverged_magnet") is not None else ""
+        print(
+            f"  DIVERGED ({summary.get('diverged_reason')}) at t = {summary['diverged_at_s']:.4f} s, "
+            f"{summary['diverged_at_m']:.2f} m travelled{magnet}",
+        )
+    files = "timeseries.csv, timeseries.parquet, timeseries.png" if parquet else "timeseries.csv, timeseries.png"
+    print(f"  results in {out}/ ({files}, summary.json)")
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from orchestrator.files import prepare_output_dir
+
+    scenario = _load(args.scenario, args.em, args)
+    out = prepare_output_dir(Path(args.out) if args.out else Path("results") / f"{scenario.name}_compare")
+    print(f"maglev: {scenario.name}: co-simulation against the monolithic reference", file=sys.stderr)
+    print(f"maglev: {engines.describe(scenario, 'cosim')}", file=sys.stderr)
+    _note_compilation()
+    comparison = _api().compare(scenario, progress=_progress(args))
+    report = comparison.save(out)
+    ref, other = comparison.reference, comparison.other
+    print(f"  largest difference relative to the reference's peak ({other.engine} vs {ref.engine}):")
+    for key, value in report["largest_difference_rel_peak"].items():
+        print(f"  {key:16s} {'n/a' if value is None else f'{100 * value:.3f} %'}")
+    print(f"  wall time: {ref.wall_time_s:.1f} s monolithic, {other.wall_time_s:.1f} s co-simulation")
+    print(f"  results in {out}/ (compare.png, compare.json)")
+    if comparison.status == "interrupted":
+        print(f"maglev: interrupted; the results so far are in {out}/", file=sys.stderr)
+    return _exit_code(comparison.status)
+
+
+# --- sweeps and stability ---------------------------------------------------------------------
+def _sweep_out(args: argparse.Namespace, name: str) -> Path:
+    from orchestrator.files import prepare_output_dir
+
+    return prepare_output_dir(Path(args.out) if args.out else Path("results") / "sweeps" / name)
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from orchestrator.sweep import load_sweep
+
+    definition = load_sweep(args.sweep)
+    out = _sweep_out(args, definition.name)
+    table = _api().sweep(
+        definition,
+        out=out,
+        engine=args.engine,
+        workers=args.workers,
+        scheduler=args.scheduler,
+        parquet=args.parquet,
+        progress=not args.quiet,
+    )
+    return EXIT_ERROR if (table["status"] == "error").any() else EXIT_OK
+
+
+def cmd_stability(args: argparse.Namespace) -> int:
+    from orchestrator.sweep import load_sweep
+    from orchestrator.sweep.stability import describe_case, describe_scan, parse_bisect
+
+    definition = load_sweep(args.sweep)
+    out = _sweep_out(args, definition.name)
+    print(f"maglev: stability {definition.name}: {describe_scan(definition)}", file=sys.stderr)
+    table = _api().stability(
+        args.sweep, out=out, engine=args.engine, workers=args.workers, scheduler=args.scheduler, progress=not args.quiet
+    )
+    key = parse_bisect(definition.bisect).key
+    for case_id, row in table.iterrows():
+        print(f"  {case_id}: {describe_case(row.to_dict(), key)}")
+    return EXIT_ERROR if (table["result"] == "error").any() else EXIT_OK
+
+
+# --- FMUs and SSP -----------------------------------------------------------------------------
+def cmd_build(args: argparse.Namespace) -> int:
+    """Build, then validate with fmpy (an FMU that fails validation: exit 1)."""
+    paths = _api().build_fmus(args.out, args.only)
+    for key, path in paths.items():
+        print(f"{key:15s} {path}  valid")
+    return EXIT_OK
+
+
+def cmd_export_ssp(args: argparse.Namespace) -> int:
+    """Write the archive and say what is in it."""
+    import zipfile
+    from xml.etree import ElementTree as ET
+
+    from orchestrator.ssp import NS
+
+    path = _api().export_ssp(args.scenario, args.out, stop_time_s=args.stop_time)
+    with zipfile.ZipFile(path) as zf:
+        root = ET.fromstring(zf.read("SystemStructure.ssd"))
+        names = zf.namelist()
+    n_conn = len(root.findall(".//ssd:Connection", NS))
+    n_par = len(root.findall(".//ssv:Parameter", NS))
+    print(f"{path}: {len(names) - 1} FMUs, {n_conn} connections, {n_par} parameter values", file=sys.stderr)
+    return EXIT_OK
+
+
+# --- the parser -------------------------------------------------------------------------------
+def _whole_number_at_least_1(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a whole number >= 1") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value}: not allowed; allowed: a whole number >= 1 (1 = in this process)")
+    return value
 
 
 def _add_scenario_options(parser: argparse.ArgumentParser, default_out: str) -> None:
     """The scenario argument and the options that ``run`` and ``compare`` share."""
-    parser.add_argument("scenario", nargs="?", default=str(DEFAULT_SCENARIO), help="scenario TOML file")
+    parser.add_argument(
+        "scenario", nargs="?", default=str(DEFAULT_SCENARIO), help=f"scenario TOML file (default {DEFAULT_SCENARIO.name})"
+    )
     parser.add_argument("--em", choices=list(EM_MODELS), help="override the scenario's magnet model")
     parser.add_argument("--out", help=f"output folder (default {default_out})")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -47,83 +234,28 @@ def _add_cosim_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--iterations", type=int, help="corrector passes per macro step with state rollback (default 0)")
 
 
-def _note_compilation() -> None:
-    """Say so before a run spends its first seconds compiling (the user would see nothing)."""
-    from fmus.maglev_fmu_support import jit_cache_is_cold
-
-    if jit_cache_is_cold():
-        print("maglev: first run of this version: compiling the model kernels with numba (~10 s, cached after)", file=sys.stderr)
-
-
-def cmd_compare(args: argparse.Namespace) -> int:
-    from orchestrator.compare import write_compare
-
-    scenario = _load(args.scenario, args.em, args)
-    out = Path(args.out) if args.out else Path("results") / f"{scenario.name}_compare"
-    print(f"maglev: {scenario.name}: co-simulation against the monolithic reference", file=sys.stderr)
-    _note_compilation()
-    progress = False if args.quiet else None
-    mono = engines.run(scenario, "monolithic", progress=progress)
-    cosim = engines.run(scenario, "cosim", progress=progress)
-    report = write_compare(cosim, mono, out)
-    print(f"  largest difference relative to the reference's peak ({cosim.engine} vs {mono.engine}):")
-    for key, value in report["largest_difference_rel_peak"].items():
-        print(f"  {key:16s} {'n/a' if value is None else f'{100 * value:.3f} %'}")
-    print(f"  wall time: {mono.wall_time_s:.1f} s monolithic, {cosim.wall_time_s:.1f} s co-simulation")
-    print(f"  results in {out}/ (compare.json, compare.png)")
-    return EXIT_OK if mono.status == cosim.status == "ok" else EXIT_DIVERGED
-
-
-def cmd_run(args: argparse.Namespace) -> int:
-    engine = args.engine or engines.default_engine()
-    if engine not in engines.available():
-        raise ScenarioError(f"--engine {engine!r} is not available; choose one of {sorted(engines.available())}")
-    scenario = _load(args.scenario, args.em, args)
-    out = Path(args.out) if args.out else Path("results") / scenario.name
-    print(
-        f"maglev: {scenario.name} ({engine}, {scenario.em_model}): {scenario.values['run']['speed_kmh']:g} km/h, "
-        f"{scenario.run_length_m:g} m, {scenario.n_steps} steps of {scenario.time_step_s * 1e3:g} ms",
-        file=sys.stderr,
+def _add_sweep_options(parser: argparse.ArgumentParser, engine_help: str) -> None:
+    """Options that ``maglev sweep`` and ``maglev stability`` share."""
+    parser.add_argument(
+        "--workers", type=_whole_number_at_least_1, help="parallel worker processes (default: all cores; 1 = in this process)"
     )
-    _note_compilation()
-    result = engines.run(scenario, engine, progress=False if args.quiet else None)
-    summary = write_run_outputs(result, out)
-    _print_summary(summary, out)
-    return EXIT_OK if result.status == "ok" else EXIT_DIVERGED
-
-
-def _print_summary(summary: dict, out: Path) -> None:
-    keys = [
-        ("status", "", 1),
-        ("airgap_dev_min_mm", "mm", 1),
-        ("airgap_dev_max_mm", "mm", 1),
-        ("carbody_acc_max_m_s2", "m/s^2", 1),
-        ("bogie_acc_max_m_s2", "m/s^2", 1),
-        ("current_dev_max_a", "A", 1),
-        ("voltage_dev_max_v", "V", 1),
-        ("deflection_max_mm", "mm", 1),
-        ("daf_deflection", "", 1),
-        ("wall_time_s", "s", 1),
-    ]
-    for key, unit, _ in keys:
-        value = summary.get(key)
-        text = f"{value:.4g}" if isinstance(value, float) else str(value)
-        print(f"  {key:18s} {text} {unit}")
-    if summary["status"] != "ok":
-        print(
-            f"  DIVERGED ({summary.get('diverged_reason')}) at t = {summary['diverged_at_s']:.4f} s, "
-            f"{summary['diverged_at_m']:.2f} m travelled, magnet {summary.get('diverged_magnet')}",
-        )
-    print(f"  results in {out}/ (summary.json, timeseries.csv, timeseries.png)")
+    parser.add_argument("--scheduler", metavar="ADDRESS", help="run on a Dask distributed cluster (scheduler address)")
+    parser.add_argument("--out", help="output folder (default results/sweeps/<sweep name>)")
+    parser.add_argument("--engine", help=engine_help)
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from fmus.build import SPECS, default_out_dir
+
     parser = argparse.ArgumentParser(prog="maglev", description="EMS maglev vehicle / guideway co-simulation")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_api().__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     run = sub.add_parser("run", help="run one scenario and write summary.json, timeseries.csv and timeseries.png")
     _add_scenario_options(run, "results/<scenario name>")
     run.add_argument("--engine", help="cosim (default when available), monolithic or monolithic-adaptive")
+    run.add_argument("--parquet", action="store_true", help="also write timeseries.parquet (needs pyarrow)")
     _add_cosim_options(run)
     run.set_defaults(func=cmd_run)
 
@@ -132,18 +264,36 @@ def build_parser() -> argparse.ArgumentParser:
     _add_cosim_options(compare)
     compare.set_defaults(func=cmd_compare)
 
-    from orchestrator import report, sweep  # the parametric studies (issue 5)
+    sweep = sub.add_parser("sweep", help="run a parametric sweep (grid of scenarios) on all cores, resumable")
+    sweep.add_argument("sweep", help="sweep TOML file (e.g. scenarios/sweeps/fig9.toml)")
+    _add_sweep_options(sweep, "engine for every run (default: the sweep file's, else the default engine)")
+    sweep.add_argument("--parquet", action="store_true", help="also write sweep.parquet (needs pyarrow)")
+    sweep.set_defaults(func=cmd_sweep)
 
-    sweep.add_sweep_parser(sub)
+    stability = sub.add_parser("stability", help="bisect the speed at which each case first diverges (stability map)")
+    stability.add_argument(
+        "sweep",
+        nargs="?",
+        default=str(DEFAULT_STABILITY_FILE),
+        help="stability TOML file with [bisect] (default: the shipped one)",
+    )
+    _add_sweep_options(stability, "engine for every run")
+    stability.set_defaults(func=cmd_stability)
+
+    from orchestrator import report  # the paper's studies (figures and findings)
+
     report.add_report_parsers(sub)
 
-    from fmus.build import add_build_parser  # the FMUs (issue 3)
+    build = sub.add_parser("build", help="build the vehicle, guideway and controller FMUs (FMI 2.0 co-simulation)")
+    build.add_argument("--out", help=f"output folder (default {default_out_dir()})")
+    build.add_argument("--only", nargs="+", choices=list(SPECS), help="build only these FMUs")
+    build.set_defaults(func=cmd_build)
 
-    add_build_parser(sub)
-
-    from orchestrator.ssp import add_export_ssp_parser  # interoperability (issue 6)
-
-    add_export_ssp_parser(sub, str(DEFAULT_SCENARIO))
+    ssp = sub.add_parser("export-ssp", help="write the coupled system as an SSP 1.0 archive (SystemStructure.ssd + FMUs)")
+    ssp.add_argument("scenario", nargs="?", default=str(DEFAULT_SCENARIO), help="scenario TOML file")
+    ssp.add_argument("--out", default="maglev.ssp", help="archive to write (default maglev.ssp)")
+    ssp.add_argument("--stop-time", type=float, help="DefaultExperiment stop time [s] (default: the scenario's duration)")
+    ssp.set_defaults(func=cmd_export_ssp)
     return parser
 
 
@@ -155,12 +305,16 @@ def main(argv: list[str] | None = None) -> int:
     except ScenarioError as exc:
         print(f"maglev: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    except RuntimeError as exc:  # an FMU that failed during the run (master.FmuFailure) and the like
-        print(f"maglev: error: {exc}", file=sys.stderr)
-        return EXIT_ERROR
     except KeyboardInterrupt:
         print("maglev: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
+    except OSError as exc:  # a file that cannot be read or written: say which, no traceback
+        where = f" {exc.filename!s}" if exc.filename else ""
+        print(f"maglev: error:{where}: {exc.strerror or exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except RuntimeError as exc:  # an FMU that failed during the run (FmuFailure), an invalid FMU build
+        print(f"maglev: error: {exc}", file=sys.stderr)
+        return EXIT_ERROR
     except Exception as exc:  # noqa: BLE001 - the command line must say what went wrong, not crash
         print(f"maglev: unexpected error: {type(exc).__name__}: {exc}", file=sys.stderr)
         return EXIT_ERROR

@@ -1,14 +1,17 @@
-"""Co-simulation against the monolithic reference on the same scenario."""
+"""Two runs of a scenario side by side: the co-simulation against the monolithic reference
+(``maglev compare``), or any two runs, e.g. two controllers (``maglev.compare(a, b)``)."""
 
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from orchestrator.results import RunResult, plot_timeseries
+from orchestrator.files import write_text_atomic
+from orchestrator.results import FIGURE_SIZE, RunResult, draw_timeseries, plot_timeseries
 
 # response -> channel of RunResult.channels
 COMPARED = {
@@ -39,22 +42,76 @@ def largest_differences(result: RunResult, reference: RunResult) -> dict[str, fl
     return out
 
 
+@dataclass(repr=False)
+class Comparison:
+    """A run against a reference run: the largest differences, both summaries, the overlay."""
+
+    reference: RunResult
+    other: RunResult
+    reference_label: str
+    other_label: str
+
+    @property
+    def differences(self) -> dict[str, float | None]:
+        """Largest difference of each response relative to the reference's peak."""
+        return largest_differences(self.other, self.reference)
+
+    @property
+    def report(self) -> dict[str, Any]:
+        """What ``compare.json`` holds."""
+        ref, other = self.reference, self.other
+        return {
+            "scenario": ref.scenario.name,
+            "reference": self.reference_label,
+            "engine": self.other_label,
+            "macro_step_s": other.extra.get("macro_step_s", ref.extra.get("macro_step_s")),
+            "status": {"reference": ref.status, "engine": other.status},
+            "largest_difference_rel_peak": self.differences,
+            "wall_time_s": {"reference": ref.wall_time_s, "engine": other.wall_time_s},
+        }
+
+    @property
+    def status(self) -> str:
+        """ "ok" when both runs are, else the first other status (diverged, interrupted)."""
+        statuses = [self.reference.status, self.other.status]
+        return next((s for s in statuses if s != "ok"), "ok")
+
+    def to_dataframe(self):
+        """Both summaries side by side (one row per summary key, one column per run) and
+        ``difference_rel_peak`` of the compared responses."""
+        import pandas as pd
+
+        frame = pd.DataFrame(
+            {self.reference_label: pd.Series(self.reference.summary), self.other_label: pd.Series(self.other.summary)}
+        )
+        frame.index.name = "metric"
+        return frame
+
+    def plot(self):
+        """The Fig. 7 panels of both runs (the reference underneath), a matplotlib Figure."""
+        import matplotlib.pyplot as plt
+
+        fig = plt.figure(figsize=FIGURE_SIZE)
+        draw_timeseries(fig, [self.reference, self.other], [self.reference_label, self.other_label])
+        return fig
+
+    def save(self, out_dir: Path | str) -> dict[str, Any]:
+        """Write ``compare.png`` and, last, ``compare.json`` into ``out_dir``; returns the report."""
+        out_dir = Path(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        report = self.report
+        plot_timeseries([self.reference, self.other], out_dir / "compare.png", labels=[self.reference_label, self.other_label])
+        write_text_atomic(out_dir / "compare.json", json.dumps(report, indent=2) + "\n")
+        return report
+
+    def __repr__(self) -> str:
+        return f"Comparison({self.other_label!r} against {self.reference_label!r}, status={self.status!r})"
+
+
 def compare_report(cosim: RunResult, mono: RunResult) -> dict[str, Any]:
-    return {
-        "scenario": mono.scenario.name,
-        "reference": mono.engine,
-        "engine": cosim.engine,
-        "macro_step_s": cosim.extra.get("macro_step_s"),
-        "status": {"reference": mono.status, "engine": cosim.status},
-        "largest_difference_rel_peak": largest_differences(cosim, mono),
-        "wall_time_s": {"reference": mono.wall_time_s, "engine": cosim.wall_time_s},
-    }
+    return Comparison(mono, cosim, mono.engine, cosim.engine).report
 
 
 def write_compare(cosim: RunResult, mono: RunResult, out_dir: Path) -> dict[str, Any]:
     """Write compare.json and the overlay plot compare.png into ``out_dir``."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    report = compare_report(cosim, mono)
-    (out_dir / "compare.json").write_text(json.dumps(report, indent=2) + "\n")
-    plot_timeseries([mono, cosim], out_dir / "compare.png", labels=[mono.engine, cosim.engine])
-    return report
+    return Comparison(mono, cosim, mono.engine, cosim.engine).save(out_dir)

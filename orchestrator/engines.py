@@ -35,3 +35,19 @@ def run(scenario: Scenario, engine: str | None = None, progress: bool | None = N
     if name not in engines:
         raise ScenarioError(f"engine {name!r} is not available; choose one of {sorted(engines)}")
     return engines[name](scenario, progress=progress)
+
+
+def describe(scenario: Scenario, engine: str) -> str:
+    """What a run of ``scenario`` with ``engine`` computes, for the run banner."""
+    run = scenario.values["run"]
+    head = f"{scenario.name} ({engine}, {scenario.em_model}): {run['speed_kmh']:g} km/h, {scenario.run_length_m:g} m"
+    if engine == "cosim":
+        cfg = scenario.values["cosim"]
+        h = cfg["macro_step_s"]
+        n = max(1, int(round(scenario.duration_s / h)))
+        passes = f", {cfg['iterations']} corrector pass{'es' if cfg['iterations'] > 1 else ''}" if cfg["iterations"] else ""
+        controller = f", controller {cfg['controller_fmu']}" if cfg["controller_fmu"] else ""
+        return f"{head}, {n} macro steps of {h * 1e3:g} ms ({cfg['scheme']}{passes}{controller})"
+    if engine == "monolithic-adaptive":
+        return f"{head}, DOP853 with adaptive steps, sampled every {scenario.time_step_s * 1e3:g} ms"
+    return f"{head}, {scenario.n_steps} RK4 steps of {scenario.time_step_s * 1e3:g} ms"

@@ -19,8 +19,6 @@ to check the other tools against (docs/own_controller.md).
 
 from __future__ import annotations
 
-import argparse
-import sys
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -326,31 +324,6 @@ def run_outputs_after_step(
         cosim.free()
     out["time"] = step_s * np.arange(1, n_steps + 1)
     return out
-
-
-# --- command line ----------------------------------------------------------------------------------
-def cmd_export_ssp(args: argparse.Namespace) -> int:
-    """``maglev export-ssp``: write the archive and say what is in it."""
-    from orchestrator.cli import _load
-
-    scenario = _load(args.scenario, None)
-    path = export_ssp(scenario, args.out, stop_time_s=args.stop_time)
-    with zipfile.ZipFile(path) as zf:
-        root = ET.fromstring(zf.read("SystemStructure.ssd"))
-        names = zf.namelist()
-    n_conn = len(root.findall(".//ssd:Connection", NS))
-    n_par = len(root.findall(".//ssv:Parameter", NS))
-    print(f"{path}: {len(names) - 1} FMUs, {n_conn} connections, {n_par} parameter values", file=sys.stderr)
-    return 0
-
-
-def add_export_ssp_parser(sub: Any, default_scenario: str) -> None:
-    """Register ``maglev export-ssp`` on the command line's subparsers."""
-    parser = sub.add_parser("export-ssp", help="write the coupled system as an SSP 1.0 archive (SystemStructure.ssd + FMUs)")
-    parser.add_argument("scenario", nargs="?", default=default_scenario, help="scenario TOML file")
-    parser.add_argument("--out", default="maglev.ssp", help="archive to write (default maglev.ssp)")
-    parser.add_argument("--stop-time", type=float, help="DefaultExperiment stop time [s] (default: the scenario's duration)")
-    parser.set_defaults(func=cmd_export_ssp)
 
 
 # --- the OSP engine (libcosim) -------------------------------------------------------------------

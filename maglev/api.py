@@ -1,0 +1,309 @@
+"""The functions of :mod:`maglev`: a thin layer over ``orchestrator/`` (nothing computed here).
+
+Each function takes a :class:`Scenario` or the path of a scenario file, checks what it is
+given (the same :class:`ScenarioError` messages as the command line, raised) and calls the
+engine, sweep, FMU or SSP code of ``orchestrator`` and ``fmus``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+import tempfile
+from contextlib import nullcontext
+from pathlib import Path
+from typing import Any
+
+from orchestrator import engines as _engines
+from orchestrator.compare import Comparison
+from orchestrator.files import prepare_output_dir, prepare_output_file
+from orchestrator.results import RunResult
+from orchestrator.scenario import SCENARIOS_DIR, Scenario, ScenarioError, load_scenario
+
+SCENARIOS = SCENARIOS_DIR  # the scenario files shipped with the project (e.g. SCENARIOS / "quick_100m.toml")
+
+PathLike = str | os.PathLike
+
+
+class FmuValidationError(RuntimeError):
+    """An FMU that was built but fails fmpy's validation; the message lists the problems."""
+
+
+# --- scenarios --------------------------------------------------------------------------------
+def load(path: PathLike) -> Scenario:
+    """The scenario of a TOML file (relative paths in it are relative to the file)."""
+    return load_scenario(path)
+
+
+def _scenario(scenario_or_path: Scenario | PathLike) -> Scenario:
+    if isinstance(scenario_or_path, Scenario):
+        return scenario_or_path
+    if isinstance(scenario_or_path, (str, os.PathLike)):
+        return load_scenario(scenario_or_path)
+    raise ScenarioError(f"expected a Scenario or the path of a scenario file, got {scenario_or_path!r}")
+
+
+def _with_options(
+    scenario: Scenario,
+    em_model: str | None = None,
+    scheme: str | None = None,
+    macro_step_s: float | None = None,
+    iterations: int | None = None,
+    controller_fmu: str | None = None,
+) -> Scenario:
+    """``scenario`` with the given run and co-simulation options (validated like its keys)."""
+    if em_model is not None:
+        scenario = scenario.with_values(run={"em_model": em_model})
+    cosim = {"scheme": scheme, "macro_step_s": macro_step_s, "iterations": iterations, "controller_fmu": controller_fmu}
+    cosim = {k: v for k, v in cosim.items() if v is not None}
+    return scenario.with_values(cosim=cosim) if cosim else scenario
+
+
+def _engine(engine: str | None, cosim_options: dict[str, Any]) -> str:
+    name = engine or _engines.default_engine()
+    available = _engines.available()
+    if name not in available:
+        raise ScenarioError(f"engine {name!r} is not available; choose one of {sorted(available)}")
+    given = [k for k, v in cosim_options.items() if v is not None]
+    if given and name != "cosim":
+        raise ScenarioError(f"{', '.join(given)}: co-simulation options; engine {name!r} does not use them")
+    return name
+
+
+def engines() -> list[str]:
+    """The names of the engines that can run here (``cosim``, ``monolithic``, ...)."""
+    return sorted(_engines.available())
+
+
+# --- runs -------------------------------------------------------------------------------------
+def run(
+    scenario_or_path: Scenario | PathLike,
+    engine: str | None = None,
+    *,
+    em_model: str | None = None,
+    scheme: str | None = None,
+    macro_step_s: float | None = None,
+    iterations: int | None = None,
+    controller_fmu: str | None = None,
+    progress: bool | None = None,
+) -> RunResult:
+    """Run a scenario and return its :class:`RunResult` (``.summary``, ``.to_dataframe()``,
+    ``.plot()``, ``.save(dir)``).
+
+    ``engine``: ``"cosim"`` (the three FMUs, the default), ``"monolithic"`` (RK4 on one state
+    vector) or ``"monolithic-adaptive"`` (DOP853). The co-simulation options override the
+    scenario's ``[cosim]`` keys of the same names; ``em_model`` its ``[run] em_model``.
+    ``progress``: a progress bar (default: on a terminal). A run that diverges or is stopped
+    with Ctrl-C returns what was computed (``result.status``); bad input raises ScenarioError.
+    """
+    options = {"scheme": scheme, "macro_step_s": macro_step_s, "iterations": iterations, "controller_fmu": controller_fmu}
+    name = _engine(engine, options)
+    scenario = _with_options(_scenario(scenario_or_path), em_model, **options)
+    return _engines.run(scenario, name, progress=progress)
+
+
+def _label(result: RunResult) -> str:
+    controller = result.scenario.values["cosim"]["controller_fmu"]
+    return result.engine + (f" ({controller} controller)" if controller and result.engine.startswith("cosim") else "")
+
+
+def compare(
+    first: Scenario | PathLike | RunResult,
+    second: RunResult | None = None,
+    *,
+    labels: tuple[str, str] | list[str] | None = None,
+    reference_engine: str = "monolithic",
+    engine: str = "cosim",
+    em_model: str | None = None,
+    scheme: str | None = None,
+    macro_step_s: float | None = None,
+    iterations: int | None = None,
+    progress: bool | None = None,
+) -> Comparison:
+    """Two runs side by side (:class:`Comparison`: ``.differences``, ``.report``,
+    ``.to_dataframe()``, ``.plot()``, ``.save(dir)``).
+
+    ``compare(scenario)`` runs ``engine`` (co-simulation, with the co-simulation options)
+    against ``reference_engine`` (monolithic), as ``maglev compare`` does;
+    ``compare(result_a, result_b)`` compares two finished runs, ``result_a`` the reference
+    (e.g. two controllers). ``labels`` name them in the report and the plot.
+    """
+    if second is None:
+        if isinstance(first, RunResult):
+            raise ScenarioError("compare(result): give a second RunResult to compare with, or a scenario to run twice")
+        options = {"scheme": scheme, "macro_step_s": macro_step_s, "iterations": iterations}
+        _engine(reference_engine, {})
+        _engine(engine, options)
+        scenario = _with_options(_scenario(first), em_model, **options)
+        reference = _engines.run(scenario, reference_engine, progress=progress)
+        other = reference if reference.interrupted else _engines.run(scenario, engine, progress=progress)
+    else:
+        if not (isinstance(first, RunResult) and isinstance(second, RunResult)):
+            raise ScenarioError("compare(a, b): a and b must both be RunResults (from maglev.run)")
+        reference, other = first, second
+    if labels is None:
+        labels = (_label(reference), _label(other))
+        if labels[0] == labels[1]:
+            labels = (
+                (reference.scenario.name, other.scenario.name) if reference.scenario.name != other.scenario.name else ("a", "b")
+            )
+    if len(labels) != 2 or not all(isinstance(x, str) for x in labels):
+        raise ScenarioError(f"labels = {labels!r}: expected two strings")
+    return Comparison(reference, other, labels[0], labels[1])
+
+
+# --- sweeps -----------------------------------------------------------------------------------
+def _sweep_of(path_or_grid: Any, base: Scenario | PathLike | None, zipped: dict | None, name: str | None):
+    from orchestrator.sweep import Sweep, load_sweep, sweep_from_grid
+
+    if isinstance(path_or_grid, Sweep):
+        return path_or_grid
+    if isinstance(path_or_grid, dict):
+        scenario = _scenario(base) if base is not None else Scenario(name=name or "sweep")
+        return sweep_from_grid(path_or_grid, scenario, name=name, zipped=zipped)
+    if isinstance(path_or_grid, (str, os.PathLike)):
+        if base is not None or zipped is not None:
+            raise ScenarioError("base= and zipped= are for a grid given as a dict; a sweep file names its own base and [zip]")
+        return load_sweep(path_or_grid)
+    raise ScenarioError(f"expected a sweep file or a grid {{'section.key': [values]}}, got {path_or_grid!r}")
+
+
+def _executor(workers: int | None, scheduler: str | None):
+    from orchestrator.sweep import make_executor
+
+    return make_executor(workers, scheduler)
+
+
+def _progress(progress: bool | None) -> bool:
+    return sys.stderr.isatty() if progress is None else bool(progress)
+
+
+def sweep(
+    path_or_grid: PathLike | dict[str, list[Any]],
+    base: Scenario | PathLike | None = None,
+    *,
+    zipped: dict[str, dict[str, list[Any]]] | None = None,
+    name: str | None = None,
+    out: PathLike | None = None,
+    engine: str | None = None,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    parquet: bool = False,
+    progress: bool | None = None,
+):
+    """Run a parametric sweep and return its table (pandas DataFrame indexed by ``run_id``:
+    status, the parameters, every summary metric; the columns of ``sweep.csv``).
+
+    ``path_or_grid``: a sweep TOML file (docs/studies.md), or a grid ``{"run.speed_kmh":
+    [100, 200, 300]}`` over ``base`` (a Scenario or scenario file; default: the defaults),
+    with ``zipped`` groups of keys varied together (``{"gap": {"vehicle.z0_mm": [8, 10],
+    "vehicle.i0_a": [15.56, 19.45]}}``). ``out``: the sweep's folder (runs, ``sweep.csv``,
+    with ``parquet`` also ``sweep.parquet``), resumed when run again; default a temporary
+    folder, removed afterwards. ``workers``: processes (default all cores, 1 = this process).
+    """
+    from orchestrator.sweep import expand_runs, run_sweep, sweep_frame, sweep_rows
+
+    definition = _sweep_of(path_or_grid, base, zipped, name)
+    name = _engine(engine or definition.engine, {})
+    specs = expand_runs(definition, name)  # every run validated before anything starts
+    if parquet:
+        _require_parquet()
+    if out is not None:
+        prepare_output_dir(out, "out")
+    with tempfile.TemporaryDirectory(prefix="maglev-sweep-") if out is None else nullcontext(out) as folder:
+        executor = _executor(workers, scheduler)
+        try:
+            run_sweep(definition, Path(folder), engine=name, executor=executor, progress=_progress(progress), parquet=parquet)
+        finally:
+            executor.shutdown(wait=False, cancel_futures=True)
+        frame = sweep_frame(*sweep_rows(Path(folder), specs, definition.parameter_keys))
+    frame.attrs.update(sweep=definition.name, out_dir=None if out is None else str(out))
+    return frame
+
+
+def stability(
+    path: PathLike,
+    *,
+    out: PathLike | None = None,
+    engine: str | None = None,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    progress: bool | None = None,
+):
+    """Run a stability study (a sweep file with ``[bisect]``) and return one row per case:
+    its parameters, ``result``, ``last_stable`` and ``first_diverged`` (a pandas DataFrame).
+    ``out`` as for :func:`sweep` (``stability.csv``, ``stability.json``, the runs)."""
+    import pandas as pd
+
+    from orchestrator.sweep import load_sweep, run_stability
+
+    definition = load_sweep(path)
+    name = _engine(engine or definition.engine, {})
+    if out is not None:
+        prepare_output_dir(out, "out")
+    with tempfile.TemporaryDirectory(prefix="maglev-stability-") if out is None else nullcontext(out) as folder:
+        executor = _executor(workers, scheduler)
+        try:
+            rows = run_stability(definition, Path(folder), engine=name, executor=executor, progress=_progress(progress))
+        finally:
+            executor.shutdown(wait=False, cancel_futures=True)
+    frame = pd.DataFrame.from_records([{k: v for k, v in r.items() if k != "evaluated"} for r in rows])
+    frame.attrs.update(sweep=definition.name, out_dir=None if out is None else str(out))
+    return frame.set_index("case_id") if len(frame) else frame
+
+
+def _require_parquet() -> None:
+    try:
+        import pyarrow  # noqa: F401
+    except ImportError:
+        raise ScenarioError("Parquet output needs pyarrow: pip install 'maglev-cosim[parquet]'") from None
+
+
+# --- FMUs and SSP -----------------------------------------------------------------------------
+def build_fmus(out_dir: PathLike | None = None, only: list[str] | None = None) -> dict[str, Path]:
+    """Build the FMUs (vehicle, guideway, UTM-01 and PID controllers; ``only`` some of them)
+    into ``out_dir`` (default ``build/fmus`` of the project) and validate them with fmpy;
+    returns ``{key: path}``. An FMU that fails validation raises FmuValidationError."""
+    from fmus.build import SPECS, build_all, validate
+
+    unknown = sorted(set(only or []) - set(SPECS))
+    if unknown:
+        raise ScenarioError(f"FMUs {unknown}: unknown; allowed: {sorted(SPECS)}")
+    folder = prepare_output_dir(out_dir) if out_dir is not None else None
+    paths = build_all(folder, list(only) if only else None)
+    problems = {key: p for key, p in validate(paths).items() if p}
+    if problems:
+        text = "; ".join(f"{key} ({paths[key]}): {', '.join(p)}" for key, p in problems.items())
+        raise FmuValidationError(f"FMUs failed validation: {text}")
+    return paths
+
+
+def export_ssp(
+    scenario_or_path: Scenario | PathLike,
+    out: PathLike = "maglev.ssp",
+    *,
+    stop_time_s: float | None = None,
+    step_s: float | None = None,
+) -> Path:
+    """Write the coupled system of a scenario as an SSP 1.0 archive (the FMUs, their
+    connections and parameter values) that fmpy and libcosim run; returns its path.
+
+    The FMUs are checked as strictly as for a run (readable FMI 2.0 co-simulation FMUs with
+    every connected variable); ``stop_time_s`` (default the scenario's duration) and
+    ``step_s`` (default its macro step) must be times > 0.
+    """
+    from orchestrator.master import CoSimulation
+    from orchestrator.ssp import export_ssp as write_ssp
+    from orchestrator.system import system_for_scenario
+
+    scenario = _scenario(scenario_or_path)
+    for option, value in (("stop time (--stop-time, stop_time_s)", stop_time_s), ("step (step_s)", step_s)):
+        if value is not None and (
+            isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0
+        ):
+            raise ScenarioError(f"{option} = {value!r}: not allowed; allowed: a time > 0 s")
+    path = prepare_output_file(out)
+    system = system_for_scenario(scenario)
+    CoSimulation(system).free()  # loads and checks every FMU and connection, as a run does
+    return write_ssp(scenario, path, system=system, stop_time_s=stop_time_s, step_s=step_s)

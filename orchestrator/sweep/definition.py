@@ -1,0 +1,230 @@
+"""The sweep file, its axes and the runs it expands to (every run validated up front)."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import itertools
+import json
+import re
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from orchestrator.scenario import SCHEMA, Scenario, ScenarioError, load_scenario, read_toml
+
+SWEEP_KEYS = {"description", "base", "engine", "keep_timeseries", "scenario", "grid", "zip", "bisect"}
+
+
+@dataclass(frozen=True)
+class Axis:
+    """One axis of the grid: ``keys`` (dotted) varied together through ``values`` (tuples)."""
+
+    keys: tuple[str, ...]
+    values: tuple[tuple[Any, ...], ...]
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """A validated sweep file."""
+
+    name: str
+    description: str
+    base: Scenario
+    axes: tuple[Axis, ...]
+    engine: str | None = None
+    keep_timeseries: bool = False
+    bisect: dict[str, Any] = field(default_factory=dict)
+    path: Path | None = None
+
+    @property
+    def parameter_keys(self) -> list[str]:
+        return [k for axis in self.axes for k in axis.keys]
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """Everything a worker needs to run one point of a sweep (picklable, no open files)."""
+
+    run_id: str
+    parameters: dict[str, Any]  # dotted key -> value
+    scenario_values: dict[str, Any]  # Scenario.to_dict() of the run
+    scenario_name: str
+    base_dir: str
+    engine: str
+    keep_timeseries: bool
+
+    @property
+    def fingerprint(self) -> str:
+        """Hash of what determines the result: the scenario values, engine, kept outputs."""
+        text = json.dumps([self.scenario_values, self.engine, self.keep_timeseries], sort_keys=True, default=str)
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+    def scenario(self) -> Scenario:
+        return Scenario.from_dict(self.scenario_values, name=self.scenario_name, base_dir=Path(self.base_dir))
+
+    @property
+    def expected_steps(self) -> int:
+        """Time steps of the run (for ordering the work, longest first)."""
+        run = self.scenario_values.get("run", {})
+        length = float(run.get("run_length_m", 750.0))
+        speed = float(run.get("speed_kmh", 300.0)) / 3.6
+        return int(length / speed / float(run.get("time_step_s", 0.001)))
+
+
+def split_key(key: str, where: str) -> tuple[str, str]:
+    """``"run.speed_kmh"`` -> ``("run", "speed_kmh")``, or a ScenarioError naming ``key``."""
+    parts = key.split(".")
+    if len(parts) != 2 or parts[0] not in SCHEMA:
+        raise ScenarioError(f"{where} key {key!r}: expected 'section.key' with a section in {list(SCHEMA)}")
+    if parts[1] not in SCHEMA[parts[0]]:
+        raise ScenarioError(f"{where} key {key!r}: unknown key {parts[1]!r} in [{parts[0]}]; allowed: {list(SCHEMA[parts[0]])}")
+    return parts[0], parts[1]
+
+
+def _values_list(key: str, values: Any, where: str) -> list[Any]:
+    if not isinstance(values, list) or not values:
+        raise ScenarioError(f"{where} {key!r} = {values!r}: expected a non-empty list of values")
+    if len({json.dumps(v) for v in values}) != len(values):
+        raise ScenarioError(f"{where} {key!r} = {values!r}: the values repeat")
+    return values
+
+
+def parse_axes(grid: Any, zipped: Any) -> tuple[Axis, ...]:
+    """The axes of ``[grid]`` (one per key) and ``[zip.<group>]`` (one per group)."""
+    axes: list[Axis] = []
+    if not isinstance(grid, dict):
+        raise ScenarioError(f"[grid] must be a table of 'section.key' = [values], got {grid!r}")
+    for key, values in grid.items():
+        split_key(key, "[grid]")
+        axes.append(Axis((key,), tuple((v,) for v in _values_list(key, values, "[grid]"))))
+    if not isinstance(zipped, dict):
+        raise ScenarioError(f"[zip] must hold named tables [zip.<group>], got {zipped!r}")
+    for group, table in zipped.items():
+        where = f"[zip.{group}]"
+        if not isinstance(table, dict) or not table:
+            raise ScenarioError(f"{where} must be a table of 'section.key' = [values], got {table!r}")
+        columns = {}
+        for key, values in table.items():
+            split_key(key, where)
+            columns[key] = _values_list(key, values, where)
+        lengths = {k: len(v) for k, v in columns.items()}
+        if len(set(lengths.values())) != 1:
+            raise ScenarioError(f"{where}: the lists must have the same length to be zipped, got {lengths}")
+        axes.append(Axis(tuple(columns), tuple(zip(*columns.values()))))
+    keys = [k for a in axes for k in a.keys]
+    repeated = sorted({k for k in keys if keys.count(k) > 1})
+    if repeated:
+        raise ScenarioError(f"sweep keys {repeated} appear on more than one axis ([grid] and [zip])")
+    return tuple(axes)
+
+
+def sweep_from_dict(data: dict[str, Any], name: str, base_dir: Path) -> Sweep:
+    """Validate a parsed sweep file (``base_dir`` resolves the base scenario path)."""
+    unknown = sorted(set(data) - SWEEP_KEYS)
+    if unknown:
+        raise ScenarioError(f"sweep {name!r}: unknown keys {unknown}; allowed: {sorted(SWEEP_KEYS)}")
+    description = data.get("description", "")
+    if not isinstance(description, str):
+        raise ScenarioError(f"description = {description!r}: expected a string")
+    base_path = data.get("base")
+    if base_path is not None and not isinstance(base_path, str):
+        raise ScenarioError(f"base = {base_path!r}: expected a path to a scenario TOML file")
+    base = load_scenario(base_dir / base_path) if base_path else Scenario.from_dict({}, name=name, base_dir=base_dir)
+    inline = data.get("scenario", {})
+    if not isinstance(inline, dict) or not all(isinstance(t, dict) for t in inline.values()):
+        raise ScenarioError(f"[scenario] must hold scenario sections such as [scenario.run], got {inline!r}")
+    base = base.with_values(**inline) if inline else base
+    base = base.renamed(name)
+    engine = data.get("engine")
+    if engine is not None and not isinstance(engine, str):
+        raise ScenarioError(f"engine = {engine!r}: expected an engine name")
+    keep = data.get("keep_timeseries", False)
+    if not isinstance(keep, bool):
+        raise ScenarioError(f"keep_timeseries = {keep!r}: expected true or false")
+    bisect = data.get("bisect", {})
+    if not isinstance(bisect, dict):
+        raise ScenarioError(f"[bisect] must be a table, got {bisect!r}")
+    axes = parse_axes(data.get("grid", {}), data.get("zip", {}))
+    return Sweep(name, description, base, axes, engine, keep, bisect, base_dir / f"{name}.toml")
+
+
+def sweep_from_grid(
+    grid: dict[str, list[Any]],
+    base: Scenario,
+    name: str | None = None,
+    zipped: dict[str, dict[str, list[Any]]] | None = None,
+    engine: str | None = None,
+    keep_timeseries: bool = False,
+) -> Sweep:
+    """A sweep without a file: ``grid`` and ``zipped`` as a sweep file's ``[grid]`` and
+    ``[zip.<group>]`` (``{"run.speed_kmh": [100, 200]}``), over ``base``."""
+    if not isinstance(base, Scenario):
+        raise ScenarioError(f"base = {base!r}: expected a Scenario (maglev.load or maglev.Scenario)")
+    name = name or base.name
+    if not isinstance(keep_timeseries, bool):
+        raise ScenarioError(f"keep_timeseries = {keep_timeseries!r}: expected true or false")
+    axes = parse_axes(grid, zipped or {})
+    return Sweep(name, base.description, base.renamed(name), axes, engine, keep_timeseries)
+
+
+def load_sweep(path: str | Path) -> Sweep:
+    """Read and validate a sweep TOML file (every run is validated by :func:`expand_runs`)."""
+    path = Path(path)
+    sweep = sweep_from_dict(read_toml(path, "sweep"), name=path.stem, base_dir=path.resolve().parent)
+    return dataclasses.replace(sweep, path=path.resolve())
+
+
+# --- the runs of a sweep ----------------------------------------------------------------------
+def format_value(value: Any) -> str:
+    """A short text of a parameter value for run ids (300.0 -> '300', 'linear' -> 'linear')."""
+    if isinstance(value, float):
+        return f"{value:g}"
+    return str(value)
+
+
+def run_id_of(parameters: dict[str, Any]) -> str:
+    """A readable, file-safe run id: ``speed_kmh-300__em_model-linear``."""
+    text = "__".join(f"{key.split('.')[-1]}-{format_value(v)}" for key, v in parameters.items()) or "base"
+    return re.sub(r"[^A-Za-z0-9._=-]", "_", text)
+
+
+def grid_points(axes: Iterable[Axis]) -> Iterator[dict[str, Any]]:
+    """Every combination of the axes, as ``{dotted key: value}`` (last axis varies fastest)."""
+    axes = list(axes)
+    for combo in itertools.product(*(a.values for a in axes)):
+        point: dict[str, Any] = {}
+        for axis, values in zip(axes, combo):
+            point.update(zip(axis.keys, values))
+        yield point
+
+
+def sections_of(parameters: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """``{"run.speed_kmh": 300}`` -> ``{"run": {"speed_kmh": 300}}``."""
+    sections: dict[str, dict[str, Any]] = {}
+    for key, value in parameters.items():
+        section, name = split_key(key, "sweep")
+        sections.setdefault(section, {})[name] = value
+    return sections
+
+
+def make_spec(
+    base: Scenario, parameters: dict[str, Any], engine: str, keep_timeseries: bool, run_id: str | None = None
+) -> RunSpec:
+    """The validated run of ``base`` with ``parameters``; a ScenarioError names the run."""
+    run_id = run_id or run_id_of(parameters)
+    try:
+        scenario = base.with_values(**sections_of(parameters))
+    except ScenarioError as exc:
+        raise ScenarioError(f"sweep {base.name!r}, run {run_id} {parameters}: {exc}") from None
+    return RunSpec(run_id, dict(parameters), scenario.to_dict(), base.name, str(base.base_dir), engine, keep_timeseries)
+
+
+def expand_runs(sweep: Sweep, engine: str) -> list[RunSpec]:
+    """All runs of ``sweep`` with ``engine``, each validated."""
+    specs = [make_spec(sweep.base, p, engine, sweep.keep_timeseries) for p in grid_points(sweep.axes)]
+    ids = [s.run_id for s in specs]
+    if len(set(ids)) != len(ids):
+        raise ScenarioError(f"sweep {sweep.name!r}: run ids repeat: {sorted({i for i in ids if ids.count(i) > 1})}")
+    return specs

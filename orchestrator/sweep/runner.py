@@ -1,0 +1,109 @@
+"""One run of a sweep (in a worker process) and the whole sweep (:func:`run_sweep`)."""
+
+from __future__ import annotations
+
+import time
+import traceback
+from concurrent.futures import Executor
+from pathlib import Path
+from typing import Any
+
+from orchestrator.files import write_atomic
+from orchestrator.scenario import ScenarioError
+from orchestrator.sweep.definition import RunSpec, Sweep, expand_runs
+from orchestrator.sweep.executors import execute_runs, make_executor
+from orchestrator.sweep.store import (
+    is_done,
+    json_bytes,
+    read_summary,
+    sweep_manifest,
+    write_run_result,
+    write_sweep_csv,
+    write_sweep_parquet,
+)
+
+
+def execute_run(spec: RunSpec) -> dict[str, Any]:
+    """Run one spec and return ``{"summary", "time", "channels"}`` (time series only when kept).
+
+    Never raises: an error comes back as a summary with status "error" and the traceback;
+    only a Ctrl-C (a run that stopped as interrupted) raises KeyboardInterrupt, so that the
+    half-done run is not stored as done.
+    """
+    from orchestrator import engines
+    from orchestrator.results import summarize
+
+    try:
+        result = engines.run(spec.scenario(), spec.engine, progress=False)
+        summary = summarize(result)
+    except Exception as exc:  # noqa: BLE001 - one bad run must not stop the sweep
+        return {"summary": {"status": "error", "error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc()}}
+    if result.interrupted:
+        raise KeyboardInterrupt
+    outcome: dict[str, Any] = {"summary": summary}
+    if spec.keep_timeseries:
+        outcome["time"] = result.time
+        outcome["channels"] = result.channels
+    return outcome
+
+
+def _progress_bar(total: int, desc: str, show: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="run", disable=not show, dynamic_ncols=True)
+
+
+def run_sweep(
+    sweep: Sweep,
+    out_dir: Path,
+    engine: str | None = None,
+    executor: Executor | None = None,
+    progress: bool = True,
+    parquet: bool = False,
+) -> list[dict[str, Any]]:
+    """Run every not-yet-done run of ``sweep`` into ``out_dir``; return all summaries.
+
+    Writes ``sweep.json`` (what the sweep is), the runs as they finish, then ``sweep.csv``
+    (with ``parquet`` also ``sweep.parquet``), also after an interruption, with the runs
+    done so far.
+    """
+    from orchestrator import engines
+
+    engine = engine or sweep.engine or engines.default_engine()
+    if engine not in engines.available():
+        raise ScenarioError(f"engine {engine!r} is not available; choose one of {sorted(engines.available())}")
+    out_dir = Path(out_dir)
+    specs = expand_runs(sweep, engine)
+    write_atomic(out_dir / "sweep.json", json_bytes(sweep_manifest(sweep, engine, specs)))
+    pending = [s for s in specs if not is_done(out_dir, s)]
+    own_executor = executor is None
+    executor = executor or make_executor()
+    started = time.perf_counter()
+    counts = {"ok": 0, "diverged": 0, "error": 0}
+    bar = _progress_bar(len(pending), f"sweep {sweep.name}", progress)
+
+    def finished(spec: RunSpec, outcome: dict[str, Any]) -> None:
+        summary = write_run_result(out_dir, spec, outcome)
+        status = summary.get("status", "error")
+        counts[status] = counts.get(status, 0) + 1
+        bar.set_postfix(counts, refresh=False)
+        bar.update(1)
+
+    try:
+        if pending:
+            execute_runs(pending, executor, finished, task=execute_run)
+    finally:
+        bar.close()
+        if own_executor:
+            executor.shutdown(wait=True, cancel_futures=True)
+        write_sweep_csv(out_dir, specs, sweep.parameter_keys)
+        if parquet:
+            write_sweep_parquet(out_dir, specs, sweep.parameter_keys)
+    if progress:
+        skipped = len(specs) - len(pending)
+        done = ", ".join(f"{n} {status}" for status, n in counts.items())
+        print(
+            f"sweep {sweep.name}: {len(specs)} runs ({skipped} already done; now {done}) in "
+            f"{time.perf_counter() - started:.1f} s -> {out_dir / 'sweep.csv'}"
+        )
+    return [read_summary(out_dir, s.run_id) or {"run_id": s.run_id, "status": "error"} for s in specs]

@@ -1,0 +1,234 @@
+"""Stability studies: per grid point, the lowest value of a key (speed) at which the run
+diverges, by a scan and a bisection (``[bisect]`` of a sweep file)."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import time
+from collections.abc import Callable
+from concurrent.futures import Executor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from orchestrator.files import write_atomic
+from orchestrator.scenario import Scenario, ScenarioError
+from orchestrator.sweep.definition import RunSpec, Sweep, grid_points, make_spec, run_id_of, split_key
+from orchestrator.sweep.executors import execute_runs, make_executor
+from orchestrator.sweep.runner import _progress_bar, execute_run
+from orchestrator.sweep.store import csv_columns, is_done, json_bytes, read_summary, sweep_manifest, write_run_result
+
+
+@dataclass(frozen=True)
+class BisectSettings:
+    """``[bisect]`` of a stability file: scan ``key`` from ``low`` to ``high`` in ``scan_step``,
+    then bisect between the last stable and the first diverged value down to ``tolerance``."""
+
+    key: str = "run.speed_kmh"
+    low: float = 50.0
+    high: float = 700.0
+    scan_step: float = 100.0
+    tolerance: float = 10.0
+
+    def scan_values(self) -> list[float]:
+        """low, low + step, ..., and high itself."""
+        values = list(np.arange(self.low, self.high, self.scan_step, dtype=float))
+        return [float(v) for v in values] + [float(self.high)]
+
+
+def parse_bisect(table: dict[str, Any]) -> BisectSettings:
+    """Validate ``[bisect]``; errors name the key and value."""
+    allowed = {f.name for f in dataclasses.fields(BisectSettings)}
+    for key, value in table.items():
+        if key not in allowed:
+            raise ScenarioError(f"[bisect] unknown key {key!r} = {value!r}; allowed keys: {sorted(allowed)}")
+        if key != "key" and (isinstance(value, bool) or not isinstance(value, (int, float)) or value <= 0):
+            raise ScenarioError(f"[bisect] {key} = {value!r}: expected a number > 0")
+    settings = BisectSettings(**table)
+    split_key(settings.key, "[bisect]")
+    if settings.low >= settings.high:
+        raise ScenarioError(f"[bisect] low = {settings.low!r}, high = {settings.high!r}: allowed: low < high")
+    return settings
+
+
+def describe_scan(sweep: Sweep) -> str:
+    """What a stability study scans, in words (the defaults named as such)."""
+    b = parse_bisect(sweep.bisect)
+    given = "" if sweep.bisect else f" (the defaults: {sweep.name} has no [bisect] table)"
+    return (
+        f"each case scans {b.key} from {b.low:g} to {b.high:g} in steps of {b.scan_step:g}, then bisects the first "
+        f"bracket down to {b.tolerance:g}{given}"
+    )
+
+
+def describe_case(row: dict[str, Any], key: str) -> str:
+    """One stability row in words: where the case diverges."""
+    low, high = row.get("last_stable"), row.get("first_diverged")
+    result = row.get("result")
+    if result == "diverges":
+        where = f" (first diverged run stopped at {row['diverged_at_m']:.1f} m)" if row.get("diverged_at_m") is not None else ""
+        return f"diverges between {key} = {low:g} (stable) and {high:g}{where}"
+    if result == "stable":
+        return f"stable over the whole scan (up to {key} = {low:g})"
+    if result == "diverges at low":
+        return f"diverges already at the lowest value, {key} = {high:g}"
+    return f"error at {key} = {high:g} (see the run's error.json)" if high is not None else "error"
+
+
+@dataclass(frozen=True)
+class StabilityCase:
+    """One case of a stability study (picklable): a grid point bisected on ``settings.key``."""
+
+    case_id: str
+    parameters: dict[str, Any]
+    base_values: dict[str, Any]
+    base_name: str
+    base_dir: str
+    engine: str
+    settings: BisectSettings
+    out_dir: str
+
+    def spec(self, value: float) -> RunSpec:
+        base = Scenario.from_dict(self.base_values, name=self.base_name, base_dir=Path(self.base_dir))
+        parameters = {**self.parameters, self.settings.key: value}
+        return make_spec(
+            base, parameters, self.engine, False, run_id=f"{self.case_id}__{self.settings.key.split('.')[-1]}-{value:g}"
+        )
+
+
+def cached_run(spec: RunSpec, out_dir: Path) -> dict[str, Any]:
+    """The summary of ``spec``: read from ``out_dir`` when done, else run and write it."""
+    if is_done(out_dir, spec):
+        return read_summary(out_dir, spec.run_id) or {}
+    return write_run_result(out_dir, spec, execute_run(spec))
+
+
+def first_divergence(case: StabilityCase, run: Callable[[RunSpec], dict[str, Any]] | None = None) -> dict[str, Any]:
+    """Scan then bisect ``case`` for the lowest diverging value of ``case.settings.key``.
+
+    Returns the case parameters with ``result`` ("diverges", "stable", "diverges at low" or
+    "error"), ``last_stable`` and ``first_diverged`` (the bracket, within ``tolerance``),
+    where the first diverged run stopped, and the number of runs.
+    """
+    settings = case.settings
+    run = run or (lambda spec: cached_run(spec, Path(case.out_dir)))
+    evaluated: dict[float, dict[str, Any]] = {}
+
+    def status(value: float) -> str:
+        if value not in evaluated:
+            evaluated[value] = run(case.spec(value))
+        return evaluated[value].get("status", "error")
+
+    last_stable, first_diverged = None, None
+    for value in settings.scan_values():
+        state = status(value)
+        if state == "error":
+            return _case_row(case, "error", last_stable, value, evaluated)
+        if state == "diverged":
+            first_diverged = value
+            break
+        last_stable = value
+    if first_diverged is None:
+        return _case_row(case, "stable", last_stable, None, evaluated)
+    if last_stable is None:
+        return _case_row(case, "diverges at low", None, first_diverged, evaluated)
+    while first_diverged - last_stable > settings.tolerance:
+        middle = round(0.5 * (last_stable + first_diverged), 3)
+        state = status(middle)
+        if state == "error":
+            return _case_row(case, "error", last_stable, middle, evaluated)
+        if state == "diverged":
+            first_diverged = middle
+        else:
+            last_stable = middle
+    return _case_row(case, "diverges", last_stable, first_diverged, evaluated)
+
+
+def _case_row(
+    case: StabilityCase, result: str, last_stable: float | None, first_diverged: float | None, evaluated: dict
+) -> dict[str, Any]:
+    row: dict[str, Any] = {"case_id": case.case_id, **case.parameters, "result": result}
+    row.update(last_stable=last_stable, first_diverged=first_diverged, runs=len(evaluated))
+    if first_diverged is not None and first_diverged in evaluated:
+        s = evaluated[first_diverged]
+        row.update(
+            diverged_at_m=s.get("diverged_at_m"),
+            diverged_at_s=s.get("diverged_at_s"),
+            diverged_magnet=s.get("diverged_magnet"),
+        )
+    row["evaluated"] = {f"{v:g}": evaluated[v].get("status") for v in sorted(evaluated)}
+    return row
+
+
+def stability_cases(sweep: Sweep, engine: str, out_dir: Path) -> list[StabilityCase]:
+    """One case per grid point of ``sweep`` (its ``[bisect]`` key must not be on the grid)."""
+    settings = parse_bisect(sweep.bisect)
+    if settings.key in sweep.parameter_keys:
+        raise ScenarioError(f"[bisect] key = {settings.key!r} is also a grid key; it must be only the bisected one")
+    cases = []
+    for point in grid_points(sweep.axes):
+        make_spec(sweep.base, {**point, settings.key: settings.low}, engine, False)  # validate early
+        cases.append(
+            StabilityCase(
+                run_id_of(point),
+                point,
+                sweep.base.to_dict(explicit=True),
+                sweep.name,
+                str(sweep.base.base_dir),
+                engine,
+                settings,
+                str(out_dir),
+            )
+        )
+    return cases
+
+
+def run_stability(
+    sweep: Sweep, out_dir: Path, engine: str | None = None, executor: Executor | None = None, progress: bool = True
+) -> list[dict[str, Any]]:
+    """Bisect every case of ``sweep`` (in parallel, one case per worker); write
+    ``stability.csv`` and ``stability.json``. Every run is kept under ``OUT/runs`` and
+    reused when the study is run again."""
+    from orchestrator import engines
+
+    engine = engine or sweep.engine or engines.default_engine()
+    if engine not in engines.available():
+        raise ScenarioError(f"engine {engine!r} is not available; choose one of {sorted(engines.available())}")
+    out_dir = Path(out_dir)
+    cases = stability_cases(sweep, engine, out_dir)
+    settings = parse_bisect(sweep.bisect)
+    own_executor = executor is None
+    executor = executor or make_executor()
+    rows: dict[str, dict[str, Any]] = {}
+    bar = _progress_bar(len(cases), f"stability {sweep.name}", progress)
+
+    def finished(case: StabilityCase, row: dict[str, Any]) -> None:
+        rows[case.case_id] = row
+        bar.update(1)
+
+    started = time.perf_counter()
+    try:
+        execute_runs(cases, executor, finished, task=first_divergence, cost=lambda c: 0.0)
+    finally:
+        bar.close()
+        if own_executor:
+            executor.shutdown(wait=True, cancel_futures=True)
+    ordered = [rows[c.case_id] for c in cases if c.case_id in rows]
+    manifest = {**sweep_manifest(sweep, engine, []), "bisect": dataclasses.asdict(settings), "cases": ordered}
+    manifest["wall_time_s"] = time.perf_counter() - started
+    write_atomic(out_dir / "stability.json", json_bytes(manifest))
+    columns = csv_columns(sweep.parameter_keys, [{k: v for k, v in r.items() if k != "evaluated"} for r in ordered])
+    columns = [c for c in columns if c not in ("run_id", "status")]
+    text = io.StringIO()
+    writer = csv.DictWriter(text, fieldnames=columns, extrasaction="ignore", lineterminator="\n")
+    writer.writeheader()
+    for row in ordered:
+        writer.writerow({k: ("" if row.get(k) is None else row.get(k)) for k in columns})
+    write_atomic(out_dir / "stability.csv", text.getvalue().encode())
+    if progress:
+        print(f"stability {sweep.name}: {len(ordered)} cases in {manifest['wall_time_s']:.1f} s -> {out_dir / 'stability.csv'}")
+    return ordered
