@@ -82,11 +82,13 @@ from orchestrator.sweep.store import (
     read_summary,
     read_sweep_csv,
     run_dir,
+    sweep_frame,
     sweep_manifest,
     sweep_rows,
     write_atomic,
     write_run_result,
     write_sweep_csv,
+    write_sweep_parquet,
 )
 
 __all__ = [
@@ -131,7 +133,9 @@ __all__ = [
     "read_sweep_csv",
     "run_dir",
     "sweep_manifest",
+    "sweep_frame",
     "sweep_rows",
+    "write_sweep_parquet",
     "write_atomic",
     "write_run_result",
     "write_sweep_csv",

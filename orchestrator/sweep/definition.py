@@ -15,6 +15,7 @@ from typing import Any
 from orchestrator.scenario import SCHEMA, Scenario, ScenarioError, load_scenario, read_toml
 
 SWEEP_KEYS = {"description", "base", "engine", "keep_timeseries", "scenario", "grid", "zip", "bisect"}
+NOT_IN_FINGERPRINT = {("run", "allow_beyond_guideway"): False}  # (section, key): default
 
 
 @dataclass(frozen=True)
@@ -57,8 +58,14 @@ class RunSpec:
 
     @property
     def fingerprint(self) -> str:
-        """Hash of what determines the result: the scenario values, engine, kept outputs."""
-        text = json.dumps([self.scenario_values, self.engine, self.keep_timeseries], sort_keys=True, default=str)
+        """Hash of what determines the result: the scenario values, engine, kept outputs
+        (not the keys of :data:`NOT_IN_FINGERPRINT` at their default, which only decide
+        whether a run is allowed: adding them kept earlier results valid)."""
+        values = {s: dict(t) if isinstance(t, dict) else t for s, t in self.scenario_values.items()}
+        for (section, key), default in NOT_IN_FINGERPRINT.items():
+            if values.get(section, {}).get(key, default) == default:
+                values.get(section, {}).pop(key, None)
+        text = json.dumps([values, self.engine, self.keep_timeseries], sort_keys=True, default=str)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
     def scenario(self) -> Scenario:

@@ -1,0 +1,294 @@
+"""Issue 13: nothing a user does makes the command line lie, crash or lose a result.
+
+Ctrl-C keeps what was computed; output paths are checked before any work; every file is
+written whole (summary last); OS errors are messages; small things a user notices.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import maglev
+from orchestrator import engines
+from orchestrator.cli import DEFAULT_SCENARIO, DEFAULT_STABILITY_FILE, build_parser, main
+from orchestrator.results import EXIT_BAD_INPUT, EXIT_DIVERGED, EXIT_OK, RunResult, summarize, timeseries_figure
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def write(tmp_path: Path, name: str, text: str) -> Path:
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+# --- item 1: Ctrl-C during a run ------------------------------------------------------------------
+# A SIGINT sent from another thread while the run is in its 300th step: it reaches the main
+# thread wherever it is, most often inside the Python code of an FMU (cosim) or a kernel call.
+INTERRUPT_SCRIPT = """
+import os, signal, sys, threading
+import orchestrator.{module} as target
+original, calls = target.{function}, [0]
+def patched(*args, **kwargs):
+    calls[0] += 1
+    if calls[0] == 300:
+        threading.Timer(0.0, os.kill, (os.getpid(), signal.SIGINT)).start()
+    return original(*args, **kwargs)
+target.{function} = patched
+from orchestrator.cli import main
+sys.exit(main(["run", {scenario!r}, "--engine", {engine!r}, "--out", {out!r}, "--quiet"]))
+"""
+
+
+@pytest.mark.parametrize(
+    ("engine", "module", "function"),
+    [("cosim", "master", "CoSimulation.macro_step"), ("monolithic", "monolithic", "_rk4_step")],
+)
+def test_ctrl_c_stops_the_run_and_keeps_what_was_computed(tmp_path: Path, engine: str, module: str, function: str) -> None:
+    scenario = write(tmp_path, "long.toml", "[run]\nrun_length_m = 300.0\n[guideway]\nn_spans = 13\n")
+    out = tmp_path / "out"
+    script = INTERRUPT_SCRIPT.format(module=module, function=function, scenario=str(scenario), engine=engine, out=str(out))
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=REPO, timeout=300)
+    assert proc.returncode == 130, proc.stderr
+    assert "interrupted" in proc.stderr and "fmi2" not in proc.stderr and "Traceback" not in proc.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "interrupted"
+    rows = np.loadtxt(out / "timeseries.csv", delimiter=",", skiprows=1)
+    full = int(round(300.0 / (300 / 3.6) / 1e-3)) + 1
+    assert 250 <= len(rows) < full  # what was computed up to the Ctrl-C (near step 300), not the whole run
+    assert summary["sim_time_s"] == pytest.approx(rows[-1, 0])
+    assert (out / "timeseries.png").is_file()
+
+
+def test_a_sweep_does_not_store_an_interrupted_run_as_done(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from orchestrator.sweep import RunSpec, execute_run, make_spec
+
+    base = maglev.Scenario("s", run={"run_length_m": 25.0}, guideway={"n_spans": 3, "monitor_span": 1})
+    spec: RunSpec = make_spec(base, {"run.speed_kmh": 300.0}, "monolithic", False)
+    real = engines.run
+
+    def interrupted(*args, **kwargs) -> RunResult:
+        result = real(*args, **kwargs)
+        result.interrupted = True
+        return result
+
+    monkeypatch.setattr(engines, "run", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        execute_run(spec)
+
+
+# --- item 3: output paths checked before any work, OS errors as messages --------------------------
+@pytest.fixture
+def no_work(monkeypatch: pytest.MonkeyPatch):
+    """Any run, build or export started fails the test (the command got past its checks)."""
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("work started before the output path was checked")
+
+    monkeypatch.setattr(engines, "run", forbidden)
+    monkeypatch.setattr("fmus.build.build_all", forbidden)
+    monkeypatch.setattr("orchestrator.ssp.export_ssp", forbidden)
+    monkeypatch.setattr("orchestrator.sweep.runner.run_sweep", forbidden)
+    monkeypatch.setattr("orchestrator.sweep.stability.run_stability", forbidden)
+
+
+@pytest.mark.parametrize(
+    "command",
+    [
+        ["run", "{scenario}", "--engine", "monolithic", "--out", "{bad}"],
+        ["compare", "{scenario}", "--out", "{bad}"],
+        ["sweep", "{sweep}", "--workers", "1", "--out", "{bad}"],
+        ["stability", "{stability}", "--workers", "1", "--out", "{bad}"],
+        ["build", "--out", "{bad}"],
+        ["export-ssp", "{scenario}", "--out", "{bad}/x.ssp"],
+    ],
+)
+def test_unwritable_output_is_refused_before_any_work(tmp_path: Path, command: list[str], no_work, capsys) -> None:
+    scenario = write(tmp_path, "s.toml", "[run]\nrun_length_m = 25.0\n[guideway]\nn_spans = 3\n")
+    sweep = write(tmp_path, "sw.toml", 'base = "s.toml"\nengine = "monolithic"\n[grid]\n"run.speed_kmh" = [100, 200]\n')
+    stability = write(tmp_path, "st.toml", 'base = "s.toml"\nengine = "monolithic"\n[bisect]\nlow = 100\nhigh = 300\n')
+    blocker = write(tmp_path, "a_file", "")
+    bad = blocker / "out"  # a folder inside a file: impossible for anyone, root included
+    args = [a.format(scenario=scenario, sweep=sweep, stability=stability, bad=bad) for a in command]
+    assert main(args) == EXIT_BAD_INPUT
+    err = capsys.readouterr().err
+    assert "--out" in err and str(blocker) in err and "unexpected" not in err, err
+
+
+def test_an_os_error_while_writing_is_a_message_with_exit_2(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys) -> None:
+    scenario = write(tmp_path, "s.toml", "[run]\nrun_length_m = 25.0\n[guideway]\nn_spans = 3\n")
+
+    def disk_full(path, data) -> None:
+        raise OSError(28, "No space left on device", str(path))
+
+    monkeypatch.setattr("orchestrator.results.write_text_atomic", lambda path, text: disk_full(path, text))
+    assert main(["run", str(scenario), "--engine", "monolithic", "--out", str(tmp_path / "o"), "--quiet"]) == EXIT_BAD_INPUT
+    err = capsys.readouterr().err
+    assert "No space left on device" in err and "timeseries.csv" in err and "unexpected" not in err
+
+
+# --- item 4: every file whole, the summary last ---------------------------------------------------
+def test_an_interruption_while_writing_leaves_no_summary_and_no_half_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys
+) -> None:
+    scenario = write(tmp_path, "s.toml", "[run]\nrun_length_m = 25.0\n[guideway]\nn_spans = 3\n")
+    out = tmp_path / "o"
+
+    def ctrl_c(*args, **kwargs) -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr("orchestrator.results.plot_timeseries", ctrl_c)  # after the CSV, before the summary
+    assert main(["run", str(scenario), "--engine", "monolithic", "--out", str(out), "--quiet"]) == 130
+    assert "interrupted" in capsys.readouterr().err
+    assert not (out / "summary.json").exists()  # no "ok" beside incomplete files
+    with (out / "timeseries.csv").open() as fh:
+        assert len(list(csv.reader(fh))) == 1 + 301  # complete (written to a temporary name, renamed)
+    assert not [p.name for p in out.iterdir() if p.name.startswith(".")]  # no temporary file left
+
+
+def test_sweep_files_are_readable_by_others_under_umask_022(tmp_path: Path) -> None:
+    base = maglev.Scenario("s", run={"run_length_m": 25.0}, guideway={"n_spans": 3, "monitor_span": 1})
+    old = os.umask(0o022)
+    try:
+        maglev.sweep({"run.speed_kmh": [300.0]}, base=base, engine="monolithic", workers=1, out=tmp_path / "sw")
+    finally:
+        os.umask(old)
+    files = [p for p in (tmp_path / "sw").rglob("*") if p.is_file()]
+    assert {"sweep.csv", "sweep.json", "summary.json", "scenario.json"} <= {p.name for p in files}
+    assert {oct(p.stat().st_mode & 0o777) for p in files} == {oct(0o644)}
+
+
+# --- item 5: a diverged run, and a DAF that is not defined ----------------------------------------
+def test_a_diverged_run_reports_the_gap_closed_not_a_magnet_through_the_rail(tmp_path: Path) -> None:
+    scenario = maglev.Scenario(
+        "div",
+        run={"run_length_m": 100.0, "em_model": "linear"},
+        guideway={"n_spans": 5},
+        irregularity={"profile": "KIMM03", "scale": 3.0},
+    )
+    result = maglev.run(scenario, engine="monolithic", progress=False)
+    assert result.status == "diverged" and result.divergence.reason == "contact"
+    assert result.channels["airgap"].min() < -8e-3  # the last sample is past the contact ...
+    summary = result.summary
+    assert summary["airgap_dev_min_mm"] == -8.0  # ... the summary says the gap closed (-z0)
+    valid = result.channels["voltage"][:-1]
+    assert summary["voltage_dev_max_v"] == pytest.approx(float(np.abs(valid).max()))  # the physical samples only
+
+
+def test_daf_is_null_without_a_deflection_to_divide(tmp_path: Path) -> None:
+    scenario = maglev.Scenario("flat", run={"run_length_m": 60.0}, guideway={"n_spans": 3, "monitor_span": 1})
+    result = maglev.run(scenario, engine="monolithic", progress=False)
+    assert result.summary["daf_deflection"] > 0.9
+    result.channels["deflection_mid"][:] = 0.0  # a girder that did not deflect: no DAF (it used to say 0)
+    summary = summarize(result)
+    assert summary["daf_deflection"] is None and summary["daf_moment"] is None
+
+
+# --- item 7: export-ssp as strict as run ----------------------------------------------------------
+def test_export_ssp_refuses_a_non_fmu_controller_and_a_negative_stop_time(tmp_path: Path, capsys) -> None:
+    write(tmp_path, "not_an.fmu", "this is not a zip file")
+    scenario = write(
+        tmp_path, "s.toml", "[run]\nrun_length_m = 25.0\n[guideway]\nn_spans = 3\n[cosim]\ncontroller_fmu = 'not_an.fmu'\n"
+    )
+    assert main(["export-ssp", str(scenario), "--out", str(tmp_path / "a.ssp")]) == EXIT_BAD_INPUT
+    err = capsys.readouterr().err
+    assert "controller" in err and "not_an.fmu" in err and "not a readable FMU" in err and "unexpected" not in err
+    good = write(tmp_path, "g.toml", "[run]\nrun_length_m = 25.0\n[guideway]\nn_spans = 3\n")
+    assert main(["export-ssp", str(good), "--stop-time", "-1", "--out", str(tmp_path / "b.ssp")]) == EXIT_BAD_INPUT
+    assert "-1.0" in capsys.readouterr().err and not (tmp_path / "b.ssp").exists()
+
+
+# --- item 9: the smaller things -------------------------------------------------------------------
+def test_version(capsys) -> None:
+    with pytest.raises(SystemExit) as stop:
+        main(["--version"])
+    assert stop.value.code == 0 and capsys.readouterr().out.strip() == f"maglev {maglev.__version__}"
+
+
+def test_the_default_scenario_is_found_from_any_folder(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    for command in (["run"], ["compare"], ["export-ssp"]):
+        path = Path(build_parser().parse_args(command).scenario)
+        assert path.is_absolute() and path.is_file() and path == DEFAULT_SCENARIO
+    assert Path(build_parser().parse_args(["stability"]).sweep) == DEFAULT_STABILITY_FILE and DEFAULT_STABILITY_FILE.is_file()
+    assert maglev.load(DEFAULT_SCENARIO).name == "fig7_kimm02_300kmh"
+
+
+def test_run_output_has_no_python_none_or_dicts(tmp_path: Path, capsys) -> None:
+    scenario = write(
+        tmp_path, "s.toml", "[run]\nrun_length_m = 25.0\n[guideway]\nn_spans = 3\n[irregularity]\nprofile = 'none'\n"
+    )
+    assert main(["run", str(scenario), "--engine", "monolithic", "--out", str(tmp_path / "o"), "--quiet"]) == EXIT_OK
+    out = capsys.readouterr().out
+    assert "daf_deflection" in out and "n/a" in out  # the vehicle did not cross its span: no DAF
+    assert "None" not in out and "{" not in out
+
+
+def test_the_run_banner_says_what_the_engine_does(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys) -> None:
+    monkeypatch.setattr(engines, "run", lambda *a, **k: (_ for _ in ()).throw(KeyboardInterrupt))  # banner only
+    scenario = write(tmp_path, "s.toml", "[run]\nrun_length_m = 25.0\n[guideway]\nn_spans = 3\n")
+    main(["run", str(scenario), "--engine", "cosim", "--macro-step", "0.002", "--out", str(tmp_path / "a"), "--quiet"])
+    assert "150 macro steps of 2 ms (gauss-seidel)" in capsys.readouterr().err
+    main(["run", str(scenario), "--engine", "monolithic-adaptive", "--out", str(tmp_path / "b"), "--quiet"])
+    err = capsys.readouterr().err
+    assert "DOP853" in err and "sampled every 1 ms" in err and "steps of" not in err
+    main(["run", str(scenario), "--engine", "monolithic", "--out", str(tmp_path / "c"), "--quiet"])
+    assert "300 RK4 steps of 1 ms" in capsys.readouterr().err
+
+
+def test_a_folder_given_as_a_scenario_file_is_called_a_folder(tmp_path: Path, capsys) -> None:
+    assert main(["run", str(tmp_path), "--engine", "monolithic"]) == EXIT_BAD_INPUT
+    assert "is a folder" in capsys.readouterr().err
+
+
+def test_stability_without_bisect_says_what_it_scans(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys) -> None:
+    monkeypatch.setattr("orchestrator.sweep.stability.run_stability", lambda *a, **k: [])
+    write(tmp_path, "s.toml", "[run]\nrun_length_m = 25.0\n[guideway]\nn_spans = 3\n")
+    study = write(tmp_path, "st.toml", 'base = "s.toml"\nengine = "monolithic"\n')
+    main(["stability", str(study), "--workers", "1", "--out", str(tmp_path / "o"), "--quiet"])
+    err = capsys.readouterr().err
+    assert "run.speed_kmh from 50 to 700 in steps of 100" in err and "has no [bisect]" in err
+
+
+@pytest.mark.parametrize("workers", ["0", "-2"])
+def test_workers_below_one_are_refused(workers: str, capsys) -> None:
+    with pytest.raises(SystemExit) as stop:
+        main(["sweep", "whatever.toml", "--workers", workers])
+    assert stop.value.code == EXIT_BAD_INPUT and "whole number >= 1" in capsys.readouterr().err
+    with pytest.raises(maglev.ScenarioError, match="whole number >= 1"):
+        maglev.sweep({"run.speed_kmh": [100.0]}, workers=0)
+
+
+def test_the_reference_curve_of_an_overlay_stays_visible() -> None:
+    """The reference (first) run is drawn wide and light under the other, which is thin on top."""
+    scenario = maglev.Scenario("o", run={"run_length_m": 10.0}, guideway={"n_spans": 1})
+    result = maglev.run(scenario, engine="monolithic", progress=False)
+    fig = timeseries_figure([result, result], labels=["reference", "other"])
+    for ax in fig.axes:
+        reference, other = ax.get_lines()
+        assert reference.get_linewidth() >= 2.5 * other.get_linewidth()
+        assert reference.get_zorder() < other.get_zorder() and reference.get_alpha() < 1.0
+
+
+def test_studies_doc_does_not_call_the_scheduler_option_unimplemented() -> None:
+    text = (REPO / "docs" / "studies.md").read_text()
+    assert "--scheduler" in text and "not implemented" not in text
+
+
+def test_diverged_exit_code_and_summary_from_the_command_line(tmp_path: Path) -> None:
+    scenario = write(
+        tmp_path,
+        "d.toml",
+        "[run]\nrun_length_m = 100.0\n[guideway]\nn_spans = 5\n[irregularity]\nprofile = 'KIMM03'\nscale = 3.0\n",
+    )
+    out = tmp_path / "div"
+    assert main(["run", str(scenario), "--engine", "monolithic", "--em", "linear", "--out", str(out), "--quiet"]) == EXIT_DIVERGED
+    assert json.loads((out / "summary.json").read_text())["airgap_dev_min_mm"] == -8.0
