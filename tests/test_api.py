@@ -108,3 +108,22 @@ def test_build_fmus_checks_its_folder_and_names(tmp_path: Path) -> None:
         maglev.build_fmus(tmp_path / "file")
     paths = maglev.build_fmus(tmp_path / "fmus", only=["controller"])
     assert paths["controller"].is_file() and paths["controller"].parent == tmp_path / "fmus"
+
+
+def test_results_doc_names_every_column_and_key(short_result: maglev.RunResult) -> None:
+    """docs/results.md documents every timeseries.csv column and summary.json key (issue 15)."""
+    import re
+
+    from orchestrator.results import timeseries_units
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "results.md").read_text()
+    documented = set(re.findall(r"^\| `([^`]+)`", doc, flags=re.M))
+    columns = {re.sub(r"\[\d+\]$", "", name) for name in timeseries_units()}  # airgap_dev_mm[3] -> airgap_dev_mm
+    missing = {c for c in columns if c not in documented and not any(d.startswith(f"{c}[") for d in documented)}
+    assert not missing, f"timeseries columns not in docs/results.md: {sorted(missing)}"
+    cosim = maglev.run(short_result.scenario, progress=False).summary
+    diverged = {"diverged_at_s", "diverged_at_m", "diverged_at_x_m", "diverged_reason", "diverged_magnet", "diverged_bogie"}
+    keys = set(short_result.summary) | set(cosim) | diverged
+    assert not keys - documented, f"summary keys not in docs/results.md: {sorted(keys - documented)}"
+    for name in columns | keys:  # the unit is in the name (or the quantity has none)
+        assert "_dev" in name or not any(word in name for word in ("airgap", "current", "voltage", "sensor_gap")), name
