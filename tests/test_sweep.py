@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 from concurrent.futures import Future
 from pathlib import Path
 
@@ -235,3 +236,18 @@ def test_report_from_small_sweeps(tmp_path: Path) -> None:
     assert "nonlinear / linear peak voltage =" in text
     assert "ratio-3000 peak below ratio-2000 peak" in text
     assert "no data" in text  # Figs. 10/11 and the stability study were not run
+
+
+def test_allow_beyond_guideway_at_its_default_leaves_the_fingerprint_as_before() -> None:
+    """The key only decides whether a run is allowed: adding it kept earlier sweep results valid."""
+    from orchestrator.sweep import make_spec
+
+    base = Scenario.from_dict({"run": SHORT_RUN, "guideway": SHORT_GUIDEWAY})
+    spec = make_spec(base, {"run.speed_kmh": 300.0}, ENGINE, False)
+    without = dict(
+        spec.scenario_values, run={k: v for k, v in spec.scenario_values["run"].items() if k != "allow_beyond_guideway"}
+    )
+    assert "allow_beyond_guideway" in spec.scenario_values["run"]
+    assert spec.fingerprint == dataclasses.replace(spec, scenario_values=without).fingerprint
+    allowed = make_spec(base, {"run.speed_kmh": 300.0, "run.allow_beyond_guideway": True}, ENGINE, False)
+    assert allowed.fingerprint != spec.fingerprint

@@ -118,7 +118,8 @@ def parse_axes(grid: Any, zipped: Any) -> tuple[Axis, ...]:
             columns[key] = _values_list(key, values, where)
         lengths = {k: len(v) for k, v in columns.items()}
         if len(set(lengths.values())) != 1:
-            raise ScenarioError(f"{where}: the lists must have the same length to be zipped, got {lengths}")
+            got = ", ".join(f"{k}: {n}" for k, n in lengths.items())
+            raise ScenarioError(f"{where}: the lists must have the same length to be zipped, got lengths {got}")
         axes.append(Axis(tuple(columns), tuple(zip(*columns.values()))))
     keys = [k for a in axes for k in a.keys]
     repeated = sorted({k for k in keys if keys.count(k) > 1})
@@ -224,7 +225,8 @@ def make_spec(
     try:
         scenario = base.with_values(**sections_of(parameters))
     except ScenarioError as exc:
-        raise ScenarioError(f"sweep {base.name!r}, run {run_id} {parameters}: {exc}") from None
+        values = ", ".join(f"{k} = {v!r}" for k, v in parameters.items())
+        raise ScenarioError(f"sweep {base.name!r}, run {run_id} ({values}): {exc}") from None
     return RunSpec(run_id, dict(parameters), scenario.to_dict(), base.name, str(base.base_dir), engine, keep_timeseries)
 
 
