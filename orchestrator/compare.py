@@ -106,12 +106,3 @@ class Comparison:
 
     def __repr__(self) -> str:
         return f"Comparison({self.other_label!r} against {self.reference_label!r}, status={self.status!r})"
-
-
-def compare_report(cosim: RunResult, mono: RunResult) -> dict[str, Any]:
-    return Comparison(mono, cosim, mono.engine, cosim.engine).report
-
-
-def write_compare(cosim: RunResult, mono: RunResult, out_dir: Path) -> dict[str, Any]:
-    """Write compare.json and the overlay plot compare.png into ``out_dir``."""
-    return Comparison(mono, cosim, mono.engine, cosim.engine).save(out_dir)
