@@ -1,15 +1,17 @@
-"""Sweep results as the report reads them: rows of ``sweep.csv``, selections, small statistics."""
+"""Sweep results as the report reads them: rows of ``sweep.csv``, bisection studies
+(``stability.json`` and their runs), where peaks occur in kept time series, small statistics."""
 
 from __future__ import annotations
 
 import json
 import math
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from orchestrator.sweep import read_sweep_csv
+from orchestrator.sweep import load_run_result, read_sweep_csv
 
 Row = dict[str, Any]
 
@@ -24,6 +26,13 @@ SPEED = "run.speed_kmh"
 EM = "run.em_model"
 RATIO = "guideway.deflection_ratio"
 Z0 = "vehicle.z0_mm"
+FADE = "irregularity.fade_in_m"
+PROFILE = "irregularity.profile"
+
+# The start-up zone [m travelled]: the front magnet reaches the start of the irregularity
+# (the first support) after approach_m = 3 m, the rear one 9.4 m later, and with the longest
+# fade-in (10 m) the whole car is on the full profile after 22.4 m; 30 m covers that.
+STARTUP_WINDOW_M = 30.0
 
 
 def load_rows(sweeps_dir: Path, name: str) -> list[Row] | None:
@@ -71,12 +80,6 @@ def rel_diff(a: float, b: float) -> float:
     return abs(a - b) / abs(b) if b else float("nan")
 
 
-def fmt(v: Any, digits: int = 3) -> str:
-    if v is None or (isinstance(v, float) and not math.isfinite(v)):
-        return "-"
-    return f"{v:.{digits}g}" if isinstance(v, float) else str(v)
-
-
 def paired(rows: list[Row], metric: str, key: str, a: Any, b: Any, **where: Any) -> list[tuple[float, float, float]]:
     """(speed, value at key=a, value at key=b) where both runs are ok."""
     first = by_speed(ok(select(rows, **{key.replace(".", "__"): a}, **where)))
@@ -108,11 +111,202 @@ def load_stability(sweeps_dir: Path, name: str = "stability") -> dict[str, Any] 
         return None
 
 
-def study_base(study: dict[str, Any]):
-    """The base Scenario of a stability study (None when its file is gone)."""
-    try:
-        from orchestrator.sweep import load_sweep
+# --- bisection studies (``maglev stability`` on any scenario key) ---------------------------
+@dataclass
+class Critical:
+    """One case of a bisection study: the critical value of the bisected key lies in
+    ``(last_stable, first_diverged]`` (the runs diverge at and above it)."""
 
-        return load_sweep(study["source"]).base
-    except Exception:  # noqa: BLE001 - only labels depend on it
+    parameters: dict[str, Any]  # the grid point, dotted keys
+    result: str  # "diverges", "stable" (up to the scan's end), "diverges at low", "error"
+    last_stable: float | None
+    first_diverged: float | None
+    diverged_at_m: float | None = None  # where the first diverged run stopped [m travelled]
+    evaluated: dict[float, str] = field(default_factory=dict)  # value -> status of its run
+    runs: dict[float, Row] = field(default_factory=dict)  # value -> summary of its run (when stored)
+
+    def diverges_at(self, value: float) -> bool | None:
+        """True/False where the runs say so (above the bracket / up to its stable end), else None."""
+        if value in self.evaluated and self.evaluated[value] in ("ok", "diverged"):
+            return self.evaluated[value] == "diverged"
+        if self.first_diverged is not None and value >= self.first_diverged:
+            return True
+        if self.last_stable is not None and value <= self.last_stable:
+            return False
         return None
+
+
+@dataclass
+class BisectionStudy:
+    """A study written by ``maglev stability``: one :class:`Critical` per grid point."""
+
+    name: str
+    description: str
+    engine: str
+    key: str  # the bisected scenario key, e.g. "run.speed_kmh" or "irregularity.scale"
+    settings: dict[str, Any]  # low, high, scan_step, tolerance
+    parameter_keys: list[str]
+    cases: list[Critical]
+    wall_time_s: float | None = None
+    source: str | None = None  # the study file it was run from
+
+    def find(self, **where: Any) -> Critical | None:
+        """The case whose parameters match ``where`` (keys with '.' written as '__')."""
+        keys = {k.replace("__", "."): v for k, v in where.items()}
+        found = [c for c in self.cases if all(_same(c.parameters.get(k), v) for k, v in keys.items())]
+        return found[0] if len(found) == 1 else None
+
+    def values_of(self, key: str) -> list[Any]:
+        """The distinct values of a grid key over the cases, sorted."""
+        return sorted({c.parameters[key] for c in self.cases if key in c.parameters}, key=_sort_key)
+
+    def varying_keys(self) -> list[str]:
+        """Grid keys with more than one value."""
+        return [k for k in self.parameter_keys if len(self.values_of(k)) > 1]
+
+
+def _sort_key(v: Any) -> tuple[int, Any]:
+    return (0, float(v)) if isinstance(v, (int, float)) else (1, str(v))
+
+
+def _float_or_none(v: Any) -> float | None:
+    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else None
+
+
+def load_bisection(sweeps_dir: Path, name: str) -> BisectionStudy | None:
+    """The study in ``sweeps_dir/name/stability.json`` with its runs, or None if absent."""
+    folder = Path(sweeps_dir) / name
+    data = load_stability(sweeps_dir, name)
+    if not data or "bisect" not in data:
+        return None
+    key = data["bisect"].get("key", SPEED)
+    runs = _run_summaries(folder)
+    cases = []
+    for row in data.get("cases", []):
+        params = {k: row[k] for k in data.get("parameter_keys", []) if k in row}
+        evaluated = {float(v): str(s) for v, s in (row.get("evaluated") or {}).items()}
+        mine = {
+            float(r["parameters"][key]): r
+            for r in runs
+            if key in r["parameters"] and all(_same(r["parameters"].get(k), v) for k, v in params.items())
+        }
+        cases.append(
+            Critical(
+                params,
+                str(row.get("result", "error")),
+                _float_or_none(row.get("last_stable")),
+                _float_or_none(row.get("first_diverged")),
+                _float_or_none(row.get("diverged_at_m")),
+                evaluated,
+                mine,
+            )
+        )
+    return BisectionStudy(
+        name,
+        str(data.get("description", "")),
+        str(data.get("engine", "?")),
+        key,
+        dict(data["bisect"]),
+        list(data.get("parameter_keys", [])),
+        cases,
+        _float_or_none(data.get("wall_time_s")),
+        data.get("source"),
+    )
+
+
+def _run_summaries(folder: Path) -> list[Row]:
+    out = []
+    for path in sorted((folder / "runs").glob("*/summary.json")):
+        try:
+            summary = json.loads(path.read_text())
+        except (OSError, ValueError):
+            continue
+        if isinstance(summary.get("parameters"), dict):
+            out.append(summary)
+    return out
+
+
+def bisection_names(sweeps_dir: Path) -> list[str]:
+    """The folders of ``sweeps_dir`` that hold a bisection study, sorted."""
+    return sorted(p.parent.name for p in Path(sweeps_dir).glob("*/stability.json"))
+
+
+# --- where peaks occur (kept time series) ---------------------------------------------------
+def peak_location(result: Any, channel: str, mode: str, within_m: float | None = None) -> tuple[float, float]:
+    """(value, distance travelled [m]) of the largest |channel| ("abs") or the smallest value
+    ("min") over all its columns; ``within_m`` looks only at the first metres."""
+    data = np.asarray(result.channels[channel]).reshape(len(result.time), -1)
+    distance = np.asarray(result.distance)
+    if within_m is not None:
+        keep = distance <= within_m
+        data, distance = data[keep], distance[keep]
+    if not len(distance):
+        return float("nan"), float("nan")
+    if mode == "min":
+        per_step = np.nanmin(data, axis=1)
+        i = int(np.nanargmin(per_step))
+        return float(per_step[i]), float(distance[i])
+    per_step = np.nanmax(np.abs(data), axis=1)
+    i = int(np.nanargmax(per_step))
+    return float(per_step[i]), float(distance[i])
+
+
+def add_peak_locations(rows: list[Row], sweep_dir: Path, window_m: float = STARTUP_WINDOW_M) -> list[Row]:
+    """Add where the peak voltage and the smallest gap occur, over the run and in its first
+    ``window_m``, to each row whose time series was kept (columns ``voltage_peak_at_m``,
+    ``airgap_min_at_m``, ``startup_voltage_max_v``, ``startup_voltage_at_m``,
+    ``startup_airgap_min_mm``, ``startup_airgap_at_m``)."""
+    for row in rows:
+        try:
+            result = load_run_result(Path(sweep_dir), row["run_id"])
+        except (OSError, ValueError, KeyError):
+            continue
+        _v, row["voltage_peak_at_m"] = peak_location(result, "voltage", "abs")
+        _g, row["airgap_min_at_m"] = peak_location(result, "airgap", "min")
+        row["startup_voltage_max_v"], row["startup_voltage_at_m"] = peak_location(result, "voltage", "abs", window_m)
+        gap, row["startup_airgap_at_m"] = peak_location(result, "airgap", "min", window_m)
+        row["startup_airgap_min_mm"] = gap * 1e3
+    return rows
+
+
+# --- everything the report reads ----------------------------------------------------------
+@dataclass
+class Studies:
+    """The sweeps of one folder, loaded once: grids (``sweep.csv``) by name, with the peak
+    locations of kept time series added, and bisection studies (``stability.json``) by name."""
+
+    sweeps_dir: Path
+    grids: dict[str, list[Row]] = field(default_factory=dict)
+    bisections: dict[str, BisectionStudy] = field(default_factory=dict)
+
+    def rows(self, name: str) -> list[Row] | None:
+        return self.grids.get(name)
+
+    def bisection(self, name: str) -> BisectionStudy | None:
+        return self.bisections.get(name)
+
+    def manifest(self, name: str) -> dict[str, Any]:
+        """``sweep.json`` of a grid ({} if unreadable)."""
+        try:
+            return json.loads((self.sweeps_dir / name / "sweep.json").read_text())
+        except (OSError, ValueError):
+            return {}
+
+
+def load_studies(sweeps_dir: Path) -> Studies:
+    """Every grid and bisection study under ``sweeps_dir``."""
+    sweeps_dir = Path(sweeps_dir)
+    studies = Studies(sweeps_dir)
+    for path in sorted(sweeps_dir.glob("*/sweep.csv")):
+        name = path.parent.name
+        rows = load_rows(sweeps_dir, name)
+        if rows is None:
+            continue
+        if studies.manifest(name).get("keep_timeseries"):
+            add_peak_locations(rows, path.parent)
+        studies.grids[name] = rows
+    for name in bisection_names(sweeps_dir):
+        study = load_bisection(sweeps_dir, name)
+        if study is not None:
+            studies.bisections[name] = study
+    return studies

@@ -1,4 +1,4 @@
-"""The report's figures (PNG, matplotlib's Agg backend): Figs. 7-11 of the paper and the stability map."""
+"""The report's figures of the paper's grids (PNG, matplotlib's Agg backend): Figs. 7-11."""
 
 from __future__ import annotations
 
@@ -119,43 +119,5 @@ def plot_fig11(rows: list[Row], path: Path) -> None:
     for z0 in z0s:
         _plot_curve(axes, select(rows, vehicle__z0_mm=z0), f"z0 = {z0:g} mm", colors[z0], "-", "o")
     _finish_legend(fig, axes)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-
-
-def plot_stability(cases: list[Row], settings: dict[str, Any], path: Path, title: str = "Stability map (nonlinear)") -> None:
-    """First diverging speed vs z0 per ratio; the bar spans the bracket (last stable, first diverged)."""
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(8, 5))
-    ratios = sorted({c[RATIO] for c in cases})
-    for i, ratio in enumerate(ratios):
-        color = ["tab:orange", "tab:blue", "tab:green", "tab:purple"][i % 4]
-        subset = sorted((c for c in cases if c[RATIO] == ratio), key=lambda c: c[Z0])
-        shift = (i - (len(ratios) - 1) / 2) * 0.25
-        for c in subset:
-            x = c[Z0] + shift
-            if c["result"] == "diverges":
-                lo, hi = c["last_stable"], c["first_diverged"]
-                ax.errorbar(x, hi, yerr=[[hi - lo], [0]], fmt="o", color=color, capsize=4)
-            elif c["result"] == "stable":
-                ax.annotate(
-                    "", (x, settings["high"] + 40), (x, settings["high"]), arrowprops={"arrowstyle": "->", "color": color}
-                )
-                ax.plot(x, settings["high"], "^", color=color)
-            elif c["result"] == "diverges at low":
-                ax.plot(x, settings["low"], "v", color=color)
-        ax.plot([], [], "o", color=color, label=f"ratio {ratio}")
-    ax.axhline(settings["high"], color="gray", lw=0.8, ls=":")
-    ax.set_xlabel("nominal air gap z0 [mm] (i0 ~ z0)")
-    ax.set_ylabel("first diverging speed [km/h]")
-    ax.set_ylim(0, settings["high"] + 80)
-    ax.set_title(
-        f"{title}\n▲ stable up to {settings['high']:g} km/h, ● with bar = bisection bracket, "
-        f"▼ diverges already at {settings['low']:g} km/h",
-        fontsize=10,
-    )
-    ax.grid(True, alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
