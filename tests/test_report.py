@@ -280,7 +280,7 @@ def test_the_comparison_paragraph_names_each_verdict_from_the_findings() -> None
         Finding("b", "p", "o", UNDER_CONDITION, "fade_in_m = 0 and roughness 2.1 x KIMM02", topic="topic two"),
         Finding("c", "p", "o", NOT_REPRODUCED, reason="a reason", topic="topic three"),
     ]
-    text = comparison_paragraph(findings)
+    text = " ".join(comparison_paragraph(findings).split())
     assert "3 findings" in text and "topic one" in text and "topic two, under fade_in_m = 0 and roughness" in text
     assert "topic three (a reason)" in text and "1 of them need the irregularity to start" in text
 

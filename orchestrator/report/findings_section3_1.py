@@ -201,7 +201,9 @@ def fig7_voltage_ratio(studies: Studies) -> Finding:
         text = ". ".join(f"fade_in_m = {p.fade_in_m:g}: {p.voltage_ratio:.2f} x; {_where(p.nonlinear)}" for p in matching)
         if no_fade is not None and no_fade not in matching:
             text += f". {paper_start}"
-        return Finding("Fig. 7", paper, ours, UNDER_CONDITION, f"fade_in_m = {fades} (KIMM02)", text, why)
+        condition = f"fade_in_m = {fades} (KIMM02"
+        condition += f"; {no_fade.voltage_ratio:.2f}x with none)" if no_fade is not None and no_fade not in matching else ")"
+        return Finding("Fig. 7", paper, ours, UNDER_CONDITION, condition, text, why)
     if no_fade is not None and no_fade.voltage_ratio > 1.0:
         return Finding("Fig. 7", paper, ours, PARTLY, "no fade-in", paper_start, why)
     return Finding("Fig. 7", paper, ours, NOT_REPRODUCED, reason=reasons("roughness", "controller", "geometry"))

@@ -4,6 +4,7 @@ then one section per study with its figures; :func:`write_report` writes it all.
 from __future__ import annotations
 
 import re
+import textwrap
 from pathlib import Path
 
 from orchestrator.report.data import EM, PROFILE, SPEED, Studies, bisection_names, load_studies
@@ -118,7 +119,7 @@ def comparison_paragraph(findings: list[Finding], engine: str = "monolithic") ->
             f"{len(start)} of them need the irregularity to start with no or a short fade-in, as the paper's measured "
             "profile does (ours fades in over 10 m by default, MODEL.md): " + "; ".join(f.topic for f in start) + "."
         )
-    return "".join(words).strip() + "\n"
+    return textwrap.fill("".join(words).strip(), width=95, break_long_words=False, break_on_hyphens=False) + "\n"
 
 
 def _short_fade_in(condition: str) -> bool:
