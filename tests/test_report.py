@@ -21,6 +21,7 @@ from orchestrator.report.data import (
     Studies,
     load_bisection,
     peak_location,
+    start_geometry,
 )
 from orchestrator.report.findings import paper_findings
 from orchestrator.report.findings_conclusions import amplification, conclusion2_amplified
@@ -331,6 +332,12 @@ def test_report_of_a_stability_study_without_z0_has_no_raw_values(tmp_path: Path
     study = load_bisection(sweeps, "my")
     assert study is not None and study.key == SPEED and len(study.cases) == 1
     assert len(study.cases[0].runs) == len(study.cases[0].evaluated) == 3  # the runs found by their parameters
+    start = start_geometry(sweeps / "fig7", "em_model-linear")
+    scenario = Scenario.from_dict(SHORT)
+    magnets = scenario.vehicle_params().matrices.magnet_x_m
+    assert start is not None and start.front_m == scenario.values["run"]["approach_m"]
+    assert start.rear_m - start.front_m == pytest.approx(magnets.max() - magnets.min())
+    assert start.step_mm == pytest.approx(scenario.irregularity_samples()[1][0] * 1e3)
     report = write_report(sweeps, tmp_path / "report")
     text = report.read_text()
     assert "## Bisection study `my`" in text and (tmp_path / "report" / "my.png").stat().st_size > 5_000

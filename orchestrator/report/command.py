@@ -28,7 +28,10 @@ def update_readme(readme: Path, paragraph: str) -> None:
 
 
 def cmd_report(args: Any) -> int:
-    path = write_report(Path(args.sweeps), Path(args.out))
+    sweeps = Path(args.sweeps)
+    path = write_report(sweeps, Path(args.out))
+    if not any(sweeps.glob("*/sweep.csv")) and not any(sweeps.glob("*/stability.json")):
+        print(f"report: no sweep results in {sweeps} (run `maglev sweep` or `maglev stability` first): all 'no data'")
     print(f"report: {path} (figures beside it)")
     if getattr(args, "readme", None):
         update_readme(Path(args.readme), (path.parent / "comparison.md").read_text())

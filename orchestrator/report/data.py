@@ -269,6 +269,31 @@ def add_peak_locations(rows: list[Row], sweep_dir: Path, window_m: float = START
     return rows
 
 
+@dataclass(frozen=True)
+class StartGeometry:
+    """Where a run meets the start of its irregularity (the first support, x = 0)."""
+
+    front_m: float  # distance travelled when the front magnet reaches it [m]
+    rear_m: float  # ... the rear magnet [m]
+    step_mm: float  # the profile's first sample before any scale: the step there with no fade-in [mm]
+
+
+def start_geometry(sweep_dir: Path, run_id: str) -> StartGeometry | None:
+    """The :class:`StartGeometry` of a stored run (None when its scenario is not readable)."""
+    from orchestrator.scenario import Scenario
+    from orchestrator.sweep import RUNS_DIR, SCENARIO_FILE, known_values
+
+    try:
+        stored = json.loads((Path(sweep_dir) / RUNS_DIR / run_id / SCENARIO_FILE).read_text())
+        scenario = Scenario.from_dict(known_values(stored["values"]), name=stored.get("name", "run"))
+    except (OSError, ValueError, KeyError):
+        return None
+    magnets = scenario.vehicle_params().matrices.magnet_x_m
+    front = scenario.values["run"]["approach_m"]
+    _x, z, _scale = scenario.irregularity_samples()  # the samples before any scale (KIMM02 for KIMM01/02/03)
+    return StartGeometry(float(front), float(front + magnets.max() - magnets.min()), float(z[0] * 1e3))
+
+
 # --- everything the report reads ----------------------------------------------------------
 @dataclass
 class Studies:

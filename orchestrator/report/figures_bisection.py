@@ -9,7 +9,18 @@ from typing import Any
 
 import numpy as np
 
-from orchestrator.report.data import EM, FADE, SPEED, STARTUP_WINDOW_M, Z0, BisectionStudy, Critical, Row, select
+from orchestrator.report.data import (
+    EM,
+    FADE,
+    SPEED,
+    STARTUP_WINDOW_M,
+    Z0,
+    BisectionStudy,
+    Critical,
+    Row,
+    select,
+    start_geometry,
+)
 from orchestrator.report.figures import _pyplot
 from orchestrator.report.startup import PAPER_PEAK_AT_M, PAPER_SPEED_KMH, PAPER_VOLTAGE_RATIO, speed_window, startup_points
 from orchestrator.sweep import load_run_result
@@ -122,6 +133,8 @@ def plot_startup(rows: list[Row], sweep_dir: Path, scale_study: BisectionStudy |
     fade-in length; the critical roughness scale vs the fade-in length."""
     plt = _pyplot()
     fig, axes = plt.subplots(2, 2, figsize=(13, 8.5))
+    start = start_geometry(sweep_dir, rows[0]["run_id"]) if rows else None
+    front = start.front_m if start else None
     fades = sorted({float(r[FADE]) for r in rows})
     shown = [f for f in (fades[0], fades[-1]) if f is not None] if fades else []
     styles = {"linear": "--", "nonlinear": "-"}
@@ -138,7 +151,7 @@ def plot_startup(rows: list[Row], sweep_dir: Path, scale_study: BisectionStudy |
     axes[1, 0].set_ylabel("smallest gap dev. of the 16 magnets [mm]")
     for ax in axes[:, 0]:
         ax.axvline(PAPER_PEAK_AT_M, color="gray", lw=0.8, ls=":")
-        ax.set_xlabel("distance travelled [m] (front magnet at the first support after 3 m)")
+        ax.set_xlabel("distance travelled [m]" + (f" (front magnet at the first support after {front:g} m)" if front else ""))
         ax.legend(fontsize=8)
         ax.grid(True, alpha=0.3)
     axes[0, 0].set_title("KIMM02, 300 km/h, ratio 3000: the first metres", fontsize=10)

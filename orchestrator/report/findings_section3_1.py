@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from fmus.guideway.maglev_guideway_model import ROUGHNESS_SCALES
 from orchestrator.report.data import (
     EM,
     FADE,
@@ -51,7 +52,7 @@ from orchestrator.report.verdicts import (
     topic,
 )
 
-KIMM03_SCALE = 1.5  # KIMM03 = 1.5 x KIMM02 (Table 2)
+KIMM03_SCALE = ROUGHNESS_SCALES["KIMM03"] / ROUGHNESS_SCALES["KIMM02"]  # Table 2: 1.5
 
 # the peaks compared in Fig. 7 (all but the voltage)
 FIG7_PEAKS = {

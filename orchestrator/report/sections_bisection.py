@@ -17,7 +17,7 @@ from orchestrator.report.data import (
     Row,
     Studies,
     first_diverging_speed,
-    select,
+    start_geometry,
 )
 from orchestrator.report.figures_bisection import label_of, plot_bisection, plot_speed_scale, plot_startup
 from orchestrator.report.findings_section3_1 import onset_text
@@ -53,12 +53,19 @@ def startup_section(studies: Studies, out_dir: Path) -> str:
     scale = studies.bisection("startup_scale")
     if rows is None and scale is None:
         return "## The start-up study\n\nNot run (`maglev sweep scenarios/sweeps/startup.toml`, `maglev stability ...`).\n\n"
+    start = start_geometry(studies.sweeps_dir / "startup", rows[0]["run_id"]) if rows else None
+    where = (
+        f", which the front magnet reaches after {start.front_m:g} m and the rear one after {start.rear_m:.1f} m; the step "
+        f"is {start.step_mm:+.2f} mm for KIMM02 (the first sample of our stand-in) times the roughness scale"
+        if start
+        else ""
+    )
     text = [
         "## The start-up study\n",
         "The paper's two 10 m phenomena (the 1.33x peak voltage of Fig. 7(h), the divergence of Fig. 8) sit where its "
         "measured irregularity starts; it has no fade-in. Ours fades in over `fade_in_m` = 10 m by default; with "
-        "`fade_in_m = 0` the profile starts with a step at the first support, which the front magnet reaches after 3 m "
-        f"and the rear one after 12.4 m. 'First {STARTUP_WINDOW_M:g} m' below is that start-up zone.\n",
+        f"`fade_in_m = 0` the profile starts with a step at the first support{where}. 'First {STARTUP_WINDOW_M:g} m' "
+        "below is the start-up zone.\n",
     ]
     if rows is not None:
         plot_startup(rows, studies.sweeps_dir / "startup", scale, out_dir / "startup.png")
@@ -200,12 +207,19 @@ def grid_onsets(*grids: list[Row] | None) -> dict[tuple[Any, Any], str]:
     for rows in grids:
         for row in rows or []:
             if row.get("em_model") == "nonlinear":
-                groups.setdefault((row.get("deflection_ratio"), row.get("z0_mm")), []).append(row)
+                z0 = row.get("z0_mm")
+                key = (row.get("deflection_ratio"), round(z0, 6) if isinstance(z0, float) else z0)
+                groups.setdefault(key, []).append(row)
     out = {}
     for key, subset in groups.items():
         onset = first_diverging_speed(subset)
         out[key] = f"{onset:g}" if onset else f"none up to {max(r[SPEED] for r in subset):g}"
     return out
+
+
+def _exact(value: Any) -> Any:
+    """A parameter or bracket value as given (343.75, not 344)."""
+    return f"{value:g}" if isinstance(value, float) else value
 
 
 def bisection_section(studies: Studies, name: str, out_dir: Path) -> str:
@@ -221,13 +235,15 @@ def bisection_section(studies: Studies, name: str, out_dir: Path) -> str:
     rows = []
     onsets: dict[tuple[Any, Any], str] = {}
     if study.key == SPEED and {RATIO, Z0} <= set(keys) and "kimm02" in study.description.lower():
-        onsets = grid_onsets(studies.rows("fig9"), select(studies.rows("fig10_11") or [], run__em_model="nonlinear"))
+        onsets = grid_onsets(studies.rows("fig9"), studies.rows("fig10_11"))
     for case in study.cases:
-        row: Row = {**case.parameters, "result": onset_text(case, study.settings, unit.strip(" []"))}
-        row.update(last_stable=case.last_stable, first_diverged=case.first_diverged, at=case.diverged_at_m)
+        row: Row = {k: _exact(v) for k, v in case.parameters.items()}
+        row["result"] = onset_text(case, study.settings, unit.strip(" []"))
+        row.update(last_stable=_exact(case.last_stable), first_diverged=_exact(case.first_diverged), at=case.diverged_at_m)
         row["runs"] = len(case.evaluated)
         if onsets:
-            row["grid"] = onsets.get((case.parameters.get(RATIO), case.parameters.get(Z0)), "-")
+            z0 = case.parameters.get(Z0)
+            row["grid"] = onsets.get((case.parameters.get(RATIO), round(z0, 6) if isinstance(z0, float) else z0), "-")
         rows.append(row)
     columns = [(k, k.split(".")[-1]) for k in keys] + [
         ("result", "result"),
