@@ -292,6 +292,11 @@ def nonlinear_alone_bands(full: BisectionStudy | None, start: BisectionStudy | N
 
 
 # --- Fig. 9 -----------------------------------------------------------------------------------
+def _at_threshold(value: float) -> str:
+    """' (at the 10 % threshold)' for a value within a tenth of it, so a verdict that hinges on it says so."""
+    return f" (at the {SMALL_DIFFERENCE:.0%} threshold)" if abs(value / SMALL_DIFFERENCE - 1.0) <= 0.1 else ""
+
+
 @topic("little linear/nonlinear difference in the stable range (Fig. 9)")
 def fig9_little_difference(studies: Studies) -> Finding:
     paper = "Fig. 9 (50-700 km/h, KIMM02, ratios 2000/3000): linear and nonlinear differ little in the stable range"
@@ -317,7 +322,7 @@ def fig9_little_difference(studies: Studies) -> Finding:
     worst = max(diffs)
     ours = (
         f"median relative difference of the peaks over all stable pairs = {median:.1%} ("
-        + ", ".join(f"{k} {v:.1%}" for k, v in per_response.items())
+        + ", ".join(f"{k} {100 * v:.3g}%" + _at_threshold(v) for k, v in per_response.items())
         + f"); largest {worst[0]:.1%} ({worst[2]}, ratio {worst[1]}, {worst[3]:g} km/h, smallest nonlinear gap "
         f"{fmt(gaps.get((worst[1], worst[3])))} mm)"
     )
