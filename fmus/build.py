@@ -182,7 +182,8 @@ def finish_model_description(xml: bytes, units: dict[str, str], dependencies: di
             sv[0].set("unit", unit)
     _insert_after(root, _unit_definitions(set(units.values())), ("CoSimulation", "ModelExchange"))
     if root.find("DefaultExperiment") is None:
-        experiment = ET.Element("DefaultExperiment", startTime="0", stepSize="0.001")
+        # the paper's Fig. 7 run (what the FMUs' parameter defaults are): 750 m at 300 km/h
+        experiment = ET.Element("DefaultExperiment", startTime="0", stopTime="9.0", stepSize="0.001")
         _insert_after(root, experiment, ("CoSimulation", "UnitDefinitions", "TypeDefinitions", "LogCategories"))
 
     variables = list(root.find("ModelVariables"))

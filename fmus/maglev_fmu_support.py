@@ -40,7 +40,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
-from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability, Real
+from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability, Real, String
 from pythonfmu.enums import Fmi2Status
 
 # --- optional compilation of the model kernels ---------------------------------------------------
@@ -118,6 +118,14 @@ def jit(fn: Callable) -> Callable:
 
 
 # --- pure helpers ------------------------------------------------------------------------------
+DEFAULT_STEP_S = 1e-3  # the DefaultExperiment's step: the step an FMU expects before its first doStep
+# What a rate output (``*_rate``, ``wdot_*``) is: "secant": the secant over the next step of
+# the FMU's own lookahead (right in any master, a generic one included); "derivative": the
+# time derivative now (cheaper; enough for a master that exchanges at the consistent point
+# and replaces rates by secants, as our Gauss-Seidel does). docs/interface.md.
+RATE_OUTPUT_KINDS = ("secant", "derivative")
+
+
 def substeps(step_s: float, max_substep_s: float) -> int:
     """Number of equal RK4 sub-steps so that none is longer than ``max_substep_s``."""
     return max(1, math.ceil(step_s / max_substep_s - 1e-9))
@@ -197,6 +205,18 @@ def derivatives(x: np.ndarray, y: np.ndarray, ss: StateSpace) -> np.ndarray:
     return x @ ss.A.T + y @ ss.B.T
 
 
+@jit
+def voltage_and_derivative(
+    x: np.ndarray, acc: np.ndarray, gap: np.ndarray, acc_rate: np.ndarray, gap_rate: np.ndarray, fused: tuple
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`voltage` and its time derivative ``C (A x + B y) + D ydot`` of every channel in
+    one compiled call; ``fused = (A^T, B^T, C, D)``, contiguous."""
+    AT, BT, C, D = fused
+    rates = x @ AT + (acc[:, None] * BT[0] + gap[:, None] * BT[1])  # x' = A x + B y
+    v = x @ C + acc * D[0] + gap * D[1]
+    return v, rates @ C + acc_rate * D[0] + gap_rate * D[1]
+
+
 class Discretised(NamedTuple):
     """Exact discretisation over a step h with inputs linear in time (first-order hold).
 
@@ -228,6 +248,43 @@ def advance(x: np.ndarray, y: np.ndarray, ydot: np.ndarray, disc: Discretised) -
 
 
 # --- the Fmi2Slave base class ------------------------------------------------------------------
+class InputSignal:
+    """An input array with a rate (and maybe a second rate): a line in time from when each
+    element was set (:class:`MaglevSlave`). ``time``: the set time of every element, where
+    they share one (a master sets whole arrays), else None and ``times`` holds them."""
+
+    __slots__ = ("value", "rate", "rate2", "time", "times")
+
+    def __init__(self, value: str, rate: str, n: int, t: float) -> None:
+        self.value, self.rate = value, rate
+        self.rate2: str | None = None
+        self.time: float | None = t
+        self.times = np.full(n, t)
+
+    def set_at(self, t: float, idx: slice | np.ndarray, whole: bool) -> None:
+        """Elements ``idx`` (``whole``: all) were set at time ``t``."""
+        if whole:
+            self.time = t
+            return
+        if self.time is not None:
+            self.times[:] = self.time
+        self.times[idx] = t
+        self.time = t if np.all(self.times == t) else None
+
+    def elapsed(self, t: float) -> float | np.ndarray:
+        """Time since each element was set, at time ``t``."""
+        return t - (self.times if self.time is None else self.time)
+
+    def set_times(self) -> np.ndarray:
+        """The set time of each element."""
+        return self.times.copy() if self.time is None else np.full(len(self.times), self.time)
+
+    def restore(self, times: np.ndarray) -> None:
+        self.times = times
+        self.time = float(times[0]) if np.all(times == times[0]) else None
+
+
+
 class MaglevSlave(Fmi2Slave):
     """Base of the maglev FMUs: parameters in ``self._par``, time ``self._t`` (start ``self._t0``).
 
@@ -244,6 +301,23 @@ class MaglevSlave(Fmi2Slave):
     and may override the hooks :meth:`parameters_changed` and :meth:`inputs_changed`.
     The batched ``getReal`` serves lists of real outputs from one flat vector: the arrays
     ``_outputs()[key]`` of the registered outputs, in the order of registration.
+
+    **Inputs with a rate are signals in time.** An input array registered with ``rate_of``
+    is the time rate of another one (``wdot_magnet`` of ``w_magnet``): the pair is a straight
+    line from the time the value was set, ``u + udot (t - t_set)``, and every output and
+    step uses :meth:`effective_input` at the FMU's current time. A second rate (``rate2_of``,
+    e.g. ``wdot_magnet_step2``) continues the line with another slope after one step (the
+    FMU's :attr:`_step_hint`): a source that previews two steps gives a receiver the path
+    through the step after the next too. So after ``doStep`` the outputs are evaluated as
+    the inputs will stand at the end of the step: a generic master that reads outputs right
+    after the step, before it sets new inputs, gets outputs consistent with what the sources
+    predicted instead of one step stale. A master that sets the inputs at the communication
+    point first (ours) gets them as set. Setting a rate folds the elapsed part of the line
+    into the value first, so the signal stays continuous.
+
+    ``_step_hint``: the step size the FMU expects next, its last one (``DEFAULT_STEP_S``
+    before the first): the horizon of previews and of the rate outputs that are secants
+    over the step ahead. A subclass sets it in ``do_step``.
     """
 
     author = "maglev-cosim"
@@ -261,6 +335,51 @@ class MaglevSlave(Fmi2Slave):
         self._get_plans: dict[tuple[int, ...], np.ndarray | None] = {}
         self._set_plans: dict[tuple[int, ...], list | None] = {}
         self._flat_sizes: dict[str, int] = {}  # output key -> size, in the order of registration
+        self._step_hint = DEFAULT_STEP_S  # the step the FMU expects next (class docstring)
+        self._secant: bool | None = None  # secant_rates(), cached until a parameter changes
+        # input signals (class docstring): value key -> its InputSignal; every key of a
+        # signal (value, rate, second rate) -> that signal
+        self._signals: dict[str, InputSignal] = {}
+        self._signal_of: dict[str, InputSignal] = {}
+
+    # --- start values shipped in the FMU --------------------------------------------------------
+    START_VALUES_FILE = "start_values.json"
+
+    def load_start_values(self) -> None:
+        """Take the parameter values in ``resources/start_values.json`` (``{name: value}``), if
+        the FMU carries one, as this instance's defaults. ``maglev export-ssp`` writes the
+        scenario's values there (and as the start values of modelDescription.xml), so that a
+        host that applies no parameter binding of the SSP still runs the scenario. Called at
+        the end of a subclass's ``__init__``; a master may still set any of them."""
+        if not self.resources:
+            return
+        path = Path(self.resources) / self.START_VALUES_FILE
+        if not path.is_file():
+            return
+        values = json.loads(path.read_text(encoding="utf-8"))
+        unknown = sorted(set(values) - set(self._par))
+        if unknown:
+            raise ValueError(f"{path.name}: no such parameters {unknown}")
+        self._par.update(values)
+        self._secant = None
+        self.parameters_changed()
+
+    # --- rate outputs ----------------------------------------------------------------------------
+    def add_rate_outputs_parameter(self) -> None:
+        """The String parameter ``rate_outputs`` (RATE_OUTPUT_KINDS; default "secant")."""
+        self._par["rate_outputs"] = RATE_OUTPUT_KINDS[0]
+        text = "rate outputs: 'secant' over the next step of a lookahead (any master) or the 'derivative' now"
+        self.add_parameter("rate_outputs", "", text, String)
+
+    def secant_rates(self) -> bool:
+        """True when the rate outputs are secants of the lookahead (``rate_outputs = "secant"``)."""
+        if self._secant is None:
+            self._secant = str(self._par.get("rate_outputs", RATE_OUTPUT_KINDS[0])).strip().lower() == "secant"
+        return self._secant
+
+    def rate_outputs_problems(self) -> list[str]:
+        value = str(self._par.get("rate_outputs", RATE_OUTPUT_KINDS[0])).strip().lower()
+        return [] if value in RATE_OUTPUT_KINDS else [f"rate_outputs = {value!r} must be one of {list(RATE_OUTPUT_KINDS)}"]
 
     # --- hooks ---------------------------------------------------------------------------------
     def parameters_changed(self) -> None:
@@ -284,6 +403,7 @@ class MaglevSlave(Fmi2Slave):
 
         def set_par(value: Any, key: str = name) -> None:
             self._par[key] = value
+            self._secant = None
             self.parameters_changed()
 
         var = kind(
@@ -296,15 +416,33 @@ class MaglevSlave(Fmi2Slave):
         )
         self.add_variable(var, unit)
 
-    def add_input_array(self, name: str, n: int, unit: str, text: str, key: str = "", item: str = " ({})") -> None:
+    def add_input_array(
+        self,
+        name: str,
+        n: int,
+        unit: str,
+        text: str,
+        key: str = "",
+        item: str = " ({})",
+        rate_of: str = "",
+        rate2_of: str = "",
+    ) -> None:
         """Real inputs ``name[1..n]``, elements of ``self._input_array(key or name)``; descriptions
-        ``text + item.format(i)``."""
+        ``text + item.format(i)``. ``rate_of``: the key of the (already registered) input array
+        whose time rate these are (the pair is then a signal in time, class docstring);
+        ``rate2_of``: the same for its rate over the second step."""
         key = key or name
+        if rate_of:
+            signal = self._signals[rate_of] = self._signal_of[rate_of] = InputSignal(rate_of, key, n, self._t)
+            self._signal_of[key] = signal
+        if rate2_of:
+            self._signals[rate2_of].rate2 = key
+            self._signal_of[key] = self._signals[rate2_of]
         for i in range(n):
 
             def set_in(value: float, i: int = i) -> None:
-                self._input_array(key)[i] = value
-                self.inputs_changed({key})
+                if self._store_inputs(key, slice(i, i + 1), np.array([float(value)]), n == 1):
+                    self.inputs_changed({key})
 
             var = Real(
                 f"{name}[{i + 1}]",
@@ -390,22 +528,95 @@ class MaglevSlave(Fmi2Slave):
         key = tuple(vrs)
         plan = self._set_plans.get(key, False)
         if plan is False:
-            plan = self._set_plans[key] = group_plan(vrs, self._in_slot)
+            groups = group_plan(vrs, self._in_slot)
+            if groups is not None:  # with whether each group is its whole input array
+                n = {a: len(self._input_array(a)) for a, _, _ in groups}
+                groups = [(a, i, w, isinstance(i, slice) and (i.start, i.stop) == (0, n[a])) for a, i, w in groups]
+            plan = self._set_plans[key] = groups
         if plan is None:
             return super().set_real(vrs, values)
         vals = np.asarray(values, dtype=float)
         changed = set()
-        for array, idx, pos in plan:
-            target, new = self._input_array(array), vals[pos]
-            if target[idx].tobytes() != new.tobytes():  # bit for bit: an equal value changes nothing
-                target[idx] = new
+        t = self._t
+        for array, idx, pos, whole in plan:
+            new = vals[pos]
+            signal = self._signal_of.get(array)
+            if signal is None or signal.time == t:  # a held input, or a signal set at this time already
+                target = self._input_array(array)
+                if target[idx].tobytes() != new.tobytes():
+                    target[idx] = new
+                    changed.add(array)
+            elif array == signal.value:  # a value set at a new time (the usual case)
+                self._input_array(array)[idx] = new
+                signal.set_at(t, idx, whole)
+                changed.add(array)
+            elif self._store_inputs(array, idx, new, whole):  # a rate of a signal set before now
                 changed.add(array)
         if changed:
             self.inputs_changed(changed)
 
+    # --- input signals ---------------------------------------------------------------------
+    def _store_inputs(self, array: str, idx: slice | np.ndarray, new: np.ndarray, whole: bool) -> bool:
+        """Set elements ``idx`` of the input array ``array`` (``whole``: all of it) at the current
+        time; True if that changed the signal (bit for bit: the same value set at the same time
+        changes nothing)."""
+        target = self._input_array(array)
+        signal = self._signal_of.get(array)
+        t = self._t
+        if signal is not None and array != signal.value:  # a rate: keep the line so far, then the new slope
+            if signal.time != t:
+                self._rebase(signal)
+            signal = None
+        if signal is None or signal.time == t:  # a value set again at the same time: maybe no change
+            if target[idx].tobytes() == new.tobytes():
+                return False
+            target[idx] = new
+            return True
+        target[idx] = new
+        signal.set_at(t, idx, whole)
+        return True
+
+    def _rebase(self, signal: InputSignal) -> None:
+        """Fold the extrapolation since the value was set into the value (the same signal)."""
+        self._input_array(signal.value)[:] = self.effective_input(signal.value)
+        signal.time = self._t
+
+    def effective_input(self, key: str) -> np.ndarray:
+        """The input array ``key`` as it stands at the FMU's current time: ``u + udot e`` with
+        ``e = t - t_set`` for a value with a rate (with a second rate: ``u + udot min(e, H) +
+        udot2 max(e - H, 0)``, ``H`` the step hint), else as set. The stored array itself (no
+        copy) when nothing has elapsed since it was set, as in a master that sets inputs at
+        every communication point before reading outputs."""
+        signal = self._signals.get(key)
+        if signal is None or signal.time == self._t:
+            return self._input_array(key)
+        u, rate = self._input_array(key), self._input_array(signal.rate)
+        if signal.rate2 is None:
+            return u + rate * (self._t - (signal.times if signal.time is None else signal.time))
+        elapsed = signal.elapsed(self._t)
+        h = self._step_hint
+        rate2 = self._input_array(signal.rate2)
+        return u + rate * np.minimum(elapsed, h) + rate2 * np.maximum(elapsed - h, 0.0)
+
+    def effective_rate(self, key: str) -> np.ndarray:
+        """The slope of the input signal ``key`` from now on: its rate, or, where it has a second
+        rate and more than half a step (the step hint) has elapsed since it was set, that one."""
+        signal = self._signals[key]
+        rate = self._input_array(signal.rate)
+        if signal.rate2 is None or signal.time == self._t:
+            return rate
+        return np.where(signal.elapsed(self._t) > 0.5 * self._step_hint, self._input_array(signal.rate2), rate)
+
+    def inputs_are_current(self) -> bool:
+        """True when every input signal was set at the current time (effective = as set)."""
+        t = self._t
+        return all(signal.time == t for signal in self._signals.values())
+
     # --- FMI functions -------------------------------------------------------------------------
     def setup_experiment(self, start_time: float, stop_time: float | None = None, tolerance: float | None = None) -> None:
         self._t0 = self._t = float(start_time)
+        for signal in self._signals.values():  # inputs set before now count as set at the start
+            signal.time = self._t
 
     def exit_initialization_mode(self) -> None:
         problems = self._parameter_problems()
@@ -430,13 +641,19 @@ class MaglevSlave(Fmi2Slave):
             "par": dict(self._par),
             "arrays": {k: v.tolist() for k, v in arrays.items()},
             "shapes": {k: list(v.shape) for k, v in arrays.items()},
+            "set_time": {k: signal.set_times().tolist() for k, signal in self._signals.items()},
+            "step_hint": self._step_hint,
         }
 
     def _set_fmu_state(self, state: dict[str, Any]) -> None:
         if state["par"] != self._par:
             self._par = dict(state["par"])
+            self._secant = None
             self.parameters_changed()
         self._t, self._t0 = float(state["t"]), float(state["t0"])
+        self._step_hint = float(state["step_hint"])
+        for key, times in state["set_time"].items():
+            self._signals[key].restore(np.array(times, dtype=float))
         shapes = state["shapes"]
         self._restore_arrays({k: np.array(v, dtype=float).reshape(shapes[k]) for k, v in state["arrays"].items()})
 
@@ -450,11 +667,11 @@ class MaglevSlave(Fmi2Slave):
 
 
 # --- eight linear controller channels ------------------------------------------------------------
-CONTROLLER_INPUTS = (
-    ("acc", "m/s2", "absolute sensor acceleration, down +"),
-    ("gap", "m", "sensor air gap deviation"),
-    ("acc_rate", "m/s3", "time rate of acc, for a first-order hold inside the step (0: hold acc)"),
-    ("gap_rate", "m/s", "time rate of gap, for a first-order hold inside the step (0: hold gap)"),
+CONTROLLER_INPUTS = (  # (name, unit, description, the input it is the rate of)
+    ("acc", "m/s2", "absolute sensor acceleration, down +", ""),
+    ("gap", "m", "sensor air gap deviation", ""),
+    ("acc_rate", "m/s3", "time rate of acc: acc follows acc + acc_rate*(t - t_set) until set again (0: held)", "acc"),
+    ("gap_rate", "m/s", "time rate of gap: gap follows gap + gap_rate*(t - t_set) until set again (0: held)", "gap"),
 )
 
 
@@ -463,7 +680,9 @@ class ChannelController(MaglevSlave):
 
     Each doStep advances the channels exactly for measurements linear in time
     (``acc + acc_rate*tau``, ``gap + gap_rate*tau``; rates default to 0, i.e. held inputs),
-    with the step matrices cached per step size. A subclass sets ``PARAMS`` (the model's
+    with the step matrices cached per step size. Outputs: ``voltage = C x + D y`` and its
+    rate ``voltage_rate = C (A x + B y) + D ydot``, with the measurements as they stand at
+    the current time (extrapolated with their rates since they were set). A subclass sets ``PARAMS`` (the model's
     parameter dataclass, which raises ValueError listing every impossible value),
     ``N_STATES`` (states per channel) and ``FEEDTHROUGH`` (the inputs with a nonzero column
     of D), and defines :meth:`matrices` and :meth:`parameter_text`.
@@ -480,14 +699,19 @@ class ChannelController(MaglevSlave):
         n = self.N_CHANNELS
         self._par = asdict(self.PARAMS())
         self._ss: StateSpace | None = None
+        self._fused_matrices: tuple | None = None
+        self._acc_gap: tuple[np.ndarray, np.ndarray] | None = None  # the measurements now (cached)
         self._steps: OrderedDict[float, Discretised] = OrderedDict()
-        self._u = {name: np.zeros(n) for name, _, _ in CONTROLLER_INPUTS}
+        self._u = {name: np.zeros(n) for name, _, _, _ in CONTROLLER_INPUTS}
         self._x = np.zeros((n, self.N_STATES))
         for name in list(self._par):
             self.add_parameter(name, *self.parameter_text(name))
-        for name, unit, text in CONTROLLER_INPUTS:
-            self.add_input_array(name, n, unit, text, item=", channel {}")
+        self.add_rate_outputs_parameter()
+        for name, unit, text, rate_of in CONTROLLER_INPUTS:
+            self.add_input_array(name, n, unit, text, item=", channel {}", rate_of=rate_of)
         self.add_output_array("voltage", n, "V", "voltage deviation commanded to circuit", item=" {}")
+        self.add_output_array("voltage_rate", n, "V/s", "time rate of voltage, circuit", item=" {}")
+        self.load_start_values()
 
     def matrices(self, p: Any) -> StateSpace:
         """The channel's matrices for parameters ``p`` (an instance of ``PARAMS``)."""
@@ -498,21 +722,24 @@ class ChannelController(MaglevSlave):
         raise NotImplementedError
 
     def parameters_changed(self) -> None:
-        self._ss = None
+        self._ss = self._out = self._fused_matrices = self._acc_gap = None
         self._steps.clear()  # step matrices depend on the parameters
+
+    def inputs_changed(self, keys: set[str] | None = None) -> None:
+        self._out = self._acc_gap = None
 
     def _input_array(self, key: str) -> np.ndarray:
         return self._u[key]
 
     def _params(self) -> Any:
-        return self.PARAMS(**{k: float(v) for k, v in self._par.items()})
+        return self.PARAMS(**{k: float(v) for k, v in self._par.items() if k != "rate_outputs"})
 
     def _parameter_problems(self) -> list[str]:
         try:
             self._params()
         except ValueError as exc:
-            return str(exc).split("; ")
-        return []
+            return str(exc).split("; ") + self.rate_outputs_problems()
+        return self.rate_outputs_problems()
 
     def state_space(self) -> StateSpace:
         """The channel's matrices from the FMU parameters (raises ValueError if impossible)."""
@@ -530,18 +757,49 @@ class ChannelController(MaglevSlave):
                 self._steps.popitem(last=False)
         return self._steps[h]
 
+    def _measured(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(y, ydot)`` (channels, 2): the measurements at the current time and their rates."""
+        y = measurements(self.effective_input("acc"), self.effective_input("gap"))
+        return y, measurements(self._u["acc_rate"], self._u["gap_rate"])
+
+    def _measured_now(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(acc, gap)`` (channels,) at the current time (cached with the outputs)."""
+        if self._acc_gap is None:
+            self._acc_gap = (self.effective_input("acc"), self.effective_input("gap"))
+        return self._acc_gap
+
     def _outputs(self) -> dict[str, np.ndarray]:
-        # Cheap (8 x n): recomputed on every read, so it always reflects the current inputs.
-        return {"voltage": voltage(self._x, measurements(self._u["acc"], self._u["gap"]), self.state_space())}
+        # cached until the next input, step, state or parameter change
+        if self._out is None:
+            ss, h = self.state_space(), self._step_hint
+            acc, gap = self._measured_now()
+            if self.secant_rates():  # over the step ahead, as doStep will take it if nothing changes
+                y, ydot = self._measured()
+                v = voltage(self._x, y, ss)
+                v_ahead = voltage(advance(self._x, y, ydot, self._step_matrices(h)), y + ydot * h, ss)
+                rate = (v_ahead - v) / h
+            else:  # d/dt (C x + D y) = C (A x + B y) + D ydot
+                v, rate = voltage_and_derivative(self._x, acc, gap, self._u["acc_rate"], self._u["gap_rate"], self._fused())
+            self._out = {"voltage": v, "voltage_rate": rate}
+        return self._out
+
+    def _fused(self) -> tuple:
+        """``(A^T, B^T, C, D)`` of :func:`voltage_and_derivative` (cached with the state space)."""
+        if self._fused_matrices is None:
+            ss = self.state_space()
+            f = np.ascontiguousarray
+            self._fused_matrices = (f(ss.A.T), f(ss.B.T), f(ss.C, dtype=float), f(ss.D, dtype=float))
+        return self._fused_matrices
 
     def do_step(self, current_time: float, step_size: float) -> bool:
-        y = measurements(self._u["acc"], self._u["gap"])
+        y = measurements(*self._measured_now())
         ydot = measurements(self._u["acc_rate"], self._u["gap_rate"])
         x = advance(self._x, y, ydot, self._step_matrices(step_size))
         if not np.all(np.isfinite(x)):
             self.log_error(f"t = {current_time + step_size:.6f} s: controller state became non-finite")
             return False
-        self._x, self._t = x, current_time + step_size
+        self._x, self._t, self._out, self._acc_gap = x, current_time + step_size, None, None
+        self._step_hint = step_size
         return True
 
     def _state_arrays(self) -> dict[str, np.ndarray]:
@@ -550,7 +808,14 @@ class ChannelController(MaglevSlave):
     def _restore_arrays(self, arrays: dict[str, np.ndarray]) -> None:
         self._x = arrays.pop("x")
         self._u = arrays
+        self._out = self._acc_gap = None
 
     def output_dependencies(self) -> dict[str, list[str]]:
-        """voltage[c] = C x + D y: it depends directly on the ``FEEDTHROUGH`` inputs of channel c."""
-        return {f"voltage[{i + 1}]": [f"{name}[{i + 1}]" for name in self.FEEDTHROUGH] for i in range(self.N_CHANNELS)}
+        """voltage[c] = C x + D y: it depends directly on the ``FEEDTHROUGH`` inputs of channel c;
+        voltage_rate[c], the secant of the channel's lookahead, on all four inputs of channel c."""
+        deps = {}
+        for i in range(self.N_CHANNELS):
+            c = i + 1
+            deps[f"voltage[{c}]"] = [f"{name}[{c}]" for name in self.FEEDTHROUGH]
+            deps[f"voltage_rate[{c}]"] = [f"{name}[{c}]" for name, _, _, _ in CONTROLLER_INPUTS]
+        return deps

@@ -1,14 +1,15 @@
 """The exchange plan: connections ordered by direct feedthrough and batched per unit pair.
 
 :func:`check_connections` checks every connection against the FMUs' model descriptions,
-:func:`exchange_plan` orders them so that each output is read only after the inputs it
+:func:`exchange_plan` orders them so that each value is read only after the inputs it
 depends on directly have been set, and groups consecutive ones between the same two units
-into one :class:`Transfer` (one ``getReal`` and one ``setReal``).
+into one :class:`Transfer` (one ``getReal`` and one ``setReal``), rates and previews with
+their values.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -32,12 +33,13 @@ class Transfer:
 
     src: str
     dst: str
-    src_refs: list[int]
-    dst_refs: list[int]
-    rate_src_refs: list[int]  # source rate outputs (for connections that have one)
-    rate_dst_refs: list[int]  # matching destination rate inputs
-    rate_index: list[int]  # index into src_refs of the connections with a rate input
-    secant_dst_refs: list[int]  # rate inputs of every connection that has one
+    src_refs: list[int]  # source outputs of the values
+    dst_refs: list[int]  # matching destination inputs
+    rate_src_refs: list[int]  # source rate and preview outputs moved by this transfer
+    rate_dst_refs: list[int]  # matching destination rate and preview inputs
+    rate_index: list[int]  # index into src_refs of the values that have a rate input ...
+    secant_dst_refs: list[int]  # ... and those rate inputs (the secant rates of Gauss-Seidel go there)
+    zero_refs: list[int] = field(default_factory=list)  # rate inputs of values whose source has no rate: 0, held
     # further outputs of the source read with the same getReal at a communication point
     # (what the sample needs; set by CoSimulation)
     extra_refs: list[int] = field(default_factory=list)
@@ -48,20 +50,26 @@ class Transfer:
         return self.src_refs + self.rate_src_refs + self.extra_refs
 
     @property
-    def zero_refs(self) -> list[int]:
-        """Rate inputs the exchange sets to 0 (the signal is held): only when the source
-        offers none of the rates."""
-        return [] if self.rate_src_refs else self.secant_dst_refs
-
-    @property
     def set_refs(self) -> list[int]:
         """What the exchange sets on the destination in one setReal: values, rates, zeros."""
         return self.dst_refs + self.rate_dst_refs + self.zero_refs
 
 
 def exchange_plan(units: dict[str, FmuUnit], connections: list[Connection]) -> list[Transfer]:
-    """Order the connections so that each output is read after the inputs it depends on
-    directly have been set, then batch consecutive ones between the same two units."""
+    """Order the connections so that each value is read after the inputs it depends on
+    directly have been set, then batch consecutive ones between the same two units; a
+    connection's rate and preview are moved with its value.
+
+    Rates are read with their values, not after what they depend on: the rate outputs of our
+    FMUs (secants of a lookahead, or derivatives) depend on inputs that the same exchange may
+    set later (the vehicle's ``force_rate`` and ``acc_rate`` on the controller's ``voltage``,
+    which depends on ``acc``), but only through the path within the step, and with inputs
+    that are signals in time (fmus/maglev_fmu_support.py) the inputs they are read with are
+    the extrapolated values, one exchange level early. Ordering rates by their own
+    dependencies costs an extra getReal and setReal per macro step for changes of the
+    order of 1e-6 of the peak voltage (3e-6 measured on quick_100m), and rates that depend on each other (a
+    lookahead depends on every input) would form loops.
+    """
     deps = {name: u.direct_dependencies() for name, u in units.items()}
     feeding: dict[tuple[str, str], int] = {(c.dst_unit, c.dst_var): i for i, c in enumerate(connections)}
     level: dict[int, int] = {}
@@ -73,14 +81,9 @@ def exchange_plan(units: dict[str, FmuUnit], connections: list[Connection]) -> l
             loop = " -> ".join(f"{connections[j].src_unit}.{connections[j].src_var}" for j in (*path, i))
             raise CosimError(f"algebraic loop between FMUs: {loop}")
         c = connections[i]
-        inputs: set[str] = set()
-        for out in (c.src_var, c.rate_src):  # the transfer moves the rate output too
-            if out is None:
-                continue
-            d = deps[c.src_unit].get(out)
-            if d is None:  # undeclared: depends on every input of the source
-                d = {n for n, v in units[c.src_unit].variables.items() if v.causality == "input"}
-            inputs |= d
+        inputs = deps[c.src_unit].get(c.src_var)
+        if inputs is None:  # undeclared: depends on every input of the source
+            inputs = {n for n, v in units[c.src_unit].variables.items() if v.causality == "input"}
         before = [feeding[(c.src_unit, n)] for n in inputs if (c.src_unit, n) in feeding]
         level[i] = 1 + max((level_of(j, (*path, i)) for j in before), default=-1)
         return level[i]
@@ -92,17 +95,19 @@ def exchange_plan(units: dict[str, FmuUnit], connections: list[Connection]) -> l
     for (_lvl, src, dst), conns in sorted(groups.items(), key=lambda kv: kv[0][0]):
         s, d = units[src], units[dst]
         with_rate = [(k, c) for k, c in enumerate(conns) if c.rate is not None]
-        with_rate_src = [(k, c) for k, c in with_rate if c.rate_src is not None]
+        moved = [(c.rate_src, c.rate) for _, c in with_rate if c.rate_src]
+        moved += [(c.preview_src, c.preview) for c in conns if c.preview]
         plan.append(
             Transfer(
                 src=src,
                 dst=dst,
                 src_refs=s.refs([c.src_var for c in conns]),
                 dst_refs=d.refs([c.dst_var for c in conns]),
-                rate_src_refs=s.refs([c.rate_src for _, c in with_rate_src]),
-                rate_dst_refs=d.refs([c.rate for _, c in with_rate_src]),
+                rate_src_refs=s.refs([a for a, _ in moved]),
+                rate_dst_refs=d.refs([b for _, b in moved]),
                 rate_index=[k for k, _ in with_rate],
                 secant_dst_refs=d.refs([c.rate for _, c in with_rate]),
+                zero_refs=d.refs([c.rate for _, c in with_rate if not c.rate_src]),
             )
         )
     return plan
@@ -119,7 +124,10 @@ def check_connections(units: dict[str, FmuUnit], connections: list[Connection]) 
         what = f"connection {c.src_unit}.{c.src_var} -> {c.dst_unit}.{c.dst_var}"
         units[c.src_unit].require(c.src_var, "output", what)
         units[c.dst_unit].require(c.dst_var, "input", what)
-        rate = c.rate if c.rate and units[c.dst_unit].has(c.rate, "input") else None
-        rate_src = c.rate_src if rate and c.rate_src and units[c.src_unit].has(c.rate_src, "output") else None
-        checked.append(Connection(c.src_unit, c.src_var, c.dst_unit, c.dst_var, rate, rate_src))
+        src, dst = units[c.src_unit], units[c.dst_unit]
+        rate = c.rate if c.rate and dst.has(c.rate, "input") else None
+        rate_src = c.rate_src if rate and c.rate_src and src.has(c.rate_src, "output") else None
+        both = bool(c.preview and c.preview_src and dst.has(c.preview, "input") and src.has(c.preview_src, "output"))
+        preview, preview_src = (c.preview, c.preview_src) if both and rate_src else (None, None)
+        checked.append(replace(c, rate=rate, rate_src=rate_src, preview=preview, preview_src=preview_src))
     return checked

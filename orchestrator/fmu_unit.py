@@ -93,9 +93,9 @@ class FmuUnit:
         self.rolls_back = False  # the master may set an earlier FMU state (corrector passes)
         self.parameters = spec.parameters
         self._refs_cache: dict[tuple[int, ...], tuple[Any, Any, np.ndarray]] = {}
-        # the last getReal's references and values, valid until the next call that can change
-        # an output (setReal, doStep, state set or any other FMI call)
-        self._read: tuple[tuple[int, ...], np.ndarray] | None = None
+        # the getReals since the last call that can change an output (setReal, doStep, state
+        # set or any other FMI call): references -> values
+        self._read: dict[tuple[int, ...], np.ndarray] = {}
         # a setReal held back by set(defer=True): sent before the next call, dropped if the next
         # call is a setReal of (at least) the same references, which would overwrite it anyway
         self._pending: tuple[list[int], np.ndarray] | None = None
@@ -161,7 +161,7 @@ class FmuUnit:
         if self._pending is not None:
             self._flush()
         if method != "fmi2GetReal":
-            self._read = None
+            self._read.clear()
             self._sent.clear()  # e.g. a state set back brings other inputs
         try:
             return getattr(self.slave, method)(*args, **kwargs)
@@ -201,21 +201,25 @@ class FmuUnit:
         """Values of the real variables ``refs``. Reading the same list again with no call in
         between that can change an output returns the values read (outputs are functions of
         the state and the inputs), without a call."""
-        key = tuple(refs)
-        if self._read is not None and self._read[0] == key and self._pending is None:
-            return self._read[1].copy()
+        if not refs:
+            return np.zeros(0)
+        key = refs if refs.__class__ is tuple else tuple(refs)  # the master passes tuples
+        if self._pending is None and key in self._read:
+            return self._read[key].copy()
         if self._pending is not None:
             self._flush()
         vr, values, view = self._buffers(refs, key)
         status = self._get_real(self.slave.component, vr, len(refs), values)
         if status > _FMI_WARNING:
             self._fail("fmi2GetReal", status)
-        self._read = (key, view.copy())
+        self._read[key] = view.copy()
         return view.copy()
 
     def set(self, refs: list[int], values: np.ndarray, defer: bool = False) -> None:
         """Set the real inputs ``refs``; ``defer``: hold the call back until the next call to
         this unit (and drop it if that call sets the same inputs again)."""
+        if not refs:
+            return
         if self._pending is not None:
             if self._covered(self._pending[0], refs):
                 self._pending = None
@@ -224,7 +228,7 @@ class FmuUnit:
         if defer:
             self._pending = (refs, np.array(values, dtype=float))
             return
-        key = tuple(refs)
+        key = refs if refs.__class__ is tuple else tuple(refs)  # the master passes tuples
         vr, buf, view = self._buffers(refs, key)
         if key in self._sent:
             new = np.asarray(values, dtype=float)
@@ -233,7 +237,7 @@ class FmuUnit:
             view[:] = new
         else:
             view[:] = values
-        self._read = None
+        self._read.clear()
         status = self._set_real(self.slave.component, vr, len(refs), buf)
         if status > _FMI_WARNING:
             self._fail("fmi2SetReal", status)
@@ -268,7 +272,10 @@ class FmuUnit:
         """True if the step was taken; False if the FMU discarded it (e.g. contact)."""
         if self._pending is not None:
             self._flush()
-        self._read = None
+        self._read.clear()
+        # an input with a rate is a signal in time (fmus/maglev_fmu_support.py): after the step
+        # the same value means another signal, so the next setReal must not be skipped
+        self._sent.clear()
         status = self._step(self.slave.component, t, h, 0 if self.rolls_back else 1)  # 0: state may be set back
         if status == _FMI_DISCARD:
             return False
@@ -291,7 +298,8 @@ class FmuUnit:
         (fmpy's freeInstance does) while Python objects it created are still alive, e.g. the
         traceback of an FMU that failed, crashes the process at the next garbage collection.
         """
-        self._pending = self._read = None
+        self._pending = None
+        self._read.clear()
         if self.slave is None:
             return
         # FMI 2.0: after an error or fatal status no further call is allowed; pythonfmu's

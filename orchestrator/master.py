@@ -76,11 +76,19 @@ class CoSimulation:
         try:
             for name, spec in system.units.items():
                 self.units[name] = FmuUnit(name, spec)
-            self.connections = check_connections(self.units, system.connections)
+            self.connections = check_connections(self.units, [c.for_scheme(scheme) for c in system.connections])
             self.plan = exchange_plan(self.units, self.connections)
         except Exception:
             self.free()
             raise
+        if scheme == "gauss-seidel":
+            # The pass replaces every rate but the first unit's inputs (force_rate) and the
+            # vehicle's voltage_rate by secants of the sources' new outputs: the derivatives
+            # now serve as well as the secants of a lookahead, at a fraction of the cost.
+            for unit in self.units.values():
+                v = unit.variables.get("rate_outputs")
+                if v is not None and v.causality == "parameter" and "rate_outputs" not in unit.parameters:
+                    unit.parameters = {**unit.parameters, "rate_outputs": "derivative"}
         v, g = self.units["vehicle"], self.units["guideway"]
         self._vehicle_refs = {k: v.refs(names) for k, names in VEHICLE_CHANNELS.items()}
         self._voltage_refs = self.units["controller"].refs(array_names("voltage", N_CIRCUITS))
@@ -124,7 +132,10 @@ class CoSimulation:
     def _make_batches(self) -> list[tuple[Transfer, list[int], list[int], int, int]]:
         """Per transfer: the references of its one getReal and one setReal, how many of the
         values read are set (values and rates) and how many inputs are set."""
-        return [(tr, tr.get_refs, tr.set_refs, len(tr.src_refs) + len(tr.rate_src_refs), len(tr.set_refs)) for tr in self.plan]
+        return [
+            (tr, tuple(tr.get_refs), tuple(tr.set_refs), len(tr.src_refs) + len(tr.rate_src_refs), len(tr.set_refs))
+            for tr in self.plan
+        ]
 
     def _set_secant_rates(
         self, start_values: dict[int, np.ndarray], end_values: dict[int, np.ndarray], h: float, dst: str | None
@@ -141,14 +152,12 @@ class CoSimulation:
         snapshot = []
         for tr in self.plan:
             src = self.units[tr.src]
-            snapshot.append((tr, src.get(tr.src_refs), src.get(tr.rate_src_refs) if tr.rate_src_refs else None))
+            snapshot.append((tr, src.get(tr.src_refs), src.get(tr.rate_src_refs)))
         for tr, values, rates in snapshot:
             dst = self.units[tr.dst]
             dst.set(tr.dst_refs, values)
-            if rates is not None:
-                dst.set(tr.rate_dst_refs, rates)
-            elif tr.secant_dst_refs:
-                dst.set(tr.secant_dst_refs, np.zeros(len(tr.secant_dst_refs)))
+            dst.set(tr.rate_dst_refs, rates)
+            dst.set(tr.zero_refs, np.zeros(len(tr.zero_refs)))
         self._last_exchange = {n: values for n, (_tr, values, _r) in enumerate(snapshot)}
         self._fresh = False  # the sample plan assumes a consistent-point exchange
 
@@ -234,7 +243,7 @@ class CoSimulation:
                 if tr.src == name and tr.dst != name and tr.dst not in before:
                     secant = None
                     if tr.secant_dst_refs:
-                        secant = (self.units[tr.dst], tr.secant_dst_refs, np.array(tr.rate_index, dtype=np.intp))
+                        secant = (self.units[tr.dst], tuple(tr.secant_dst_refs), np.array(tr.rate_index, dtype=np.intp))
                     reads.append((n, get_refs, len(tr.src_refs), secant))
             schedule.append((name, self.units[name], takes, reads, i == len(order) - 1))
         return schedule

@@ -4,17 +4,19 @@
 Parameterization archive: ``SystemStructure.ssd`` with the three FMUs as Components
 (``resources/maglev_vehicle.fmu`` etc.), a Connector (with causality and Real type) for
 every connected variable and every recorded response, the Connections of
-:func:`orchestrator.system.default_connections` (with the rate outputs ``wdot_*``,
-``force_rate`` and ``gap_rate`` as plain connections, as our Jacobi exchanges them), the
-scenario's parameter values inline as ``ParameterBindings`` (``ssv:ParameterSet``), unit
-definitions and a ``DefaultExperiment``. The FMUs go into ``resources/``.
+:func:`orchestrator.system.default_connections` as a generic master makes them (:func:`links`:
+values, rates and the guideway's previews as plain connections), the scenario's parameter
+values inline as ``ParameterBindings`` (``ssv:ParameterSet``), unit definitions and a
+``DefaultExperiment``. The FMUs go into ``resources/``, each with the scenario's parameter
+values as its own defaults (:func:`with_start_values`), so a host that applies none or only
+some of the bindings (fmpy's SSP master, ecos) runs the same system.
 
 Other masters read the outputs right after ``doStep``, before the new inputs arrive (fmpy's
-``simulate_ssp`` and libcosim's fixed-step algorithm do). With direct feedthrough
-(vehicle ``w -> acc, gap``, controller ``acc -> voltage``) that is a different scheme from
-our Jacobi, which exchanges at the consistent point. The master runs that scheme too
-(``scheme = "jacobi-plain"``); :func:`run_outputs_after_step` records it output by output,
-to check the other tools against (docs/own_controller.md).
+``simulate_ssp`` and libcosim's fixed-step algorithm do). Our FMUs evaluate their outputs
+then as their inputs will stand at the end of the step (docs/interface.md), which makes
+that scheme nearly as accurate as our own. The master runs it too (``scheme =
+"jacobi-plain"``); :func:`run_outputs_after_step` records it output by output, to check the
+other tools against (docs/own_controller.md).
 """
 
 from __future__ import annotations
@@ -95,17 +97,20 @@ class _Described:
 
 
 def links(system: SystemDescription, fmus: dict[str, _Described]) -> list[Link]:
-    """The SSP connections of ``system``: every connection, plus its rate output -> rate
-    input where both sides offer them (a Connection's ``rate_src``/``rate``); a rate input
-    without a rate output stays unconnected (0, i.e. held), as in our Jacobi."""
+    """The SSP connections of ``system``, as a generic master makes them
+    (``Connection.for_scheme("jacobi-plain")``): every connection, its rate output -> rate
+    input and its preview output -> preview input where both sides offer them; a rate input
+    without a rate output stays unconnected (0, i.e. held)."""
     out = []
-    for c in system.connections:
+    for c in (c.for_scheme("jacobi-plain") for c in system.connections):
         what = f"connection {c.src_unit}.{c.src_var} -> {c.dst_unit}.{c.dst_var}"
-        fmus[c.src_unit].require(c.src_var, "output", what)
-        fmus[c.dst_unit].require(c.dst_var, "input", what)
+        src, dst = fmus[c.src_unit], fmus[c.dst_unit]
+        src.require(c.src_var, "output", what)
+        dst.require(c.dst_var, "input", what)
         out.append(Link(c.src_unit, c.src_var, c.dst_unit, c.dst_var))
-        if c.rate and c.rate_src and fmus[c.dst_unit].has(c.rate, "input") and fmus[c.src_unit].has(c.rate_src, "output"):
-            out.append(Link(c.src_unit, c.rate_src, c.dst_unit, c.rate))
+        for rate_src, rate in ((c.rate_src, c.rate), (c.preview_src, c.preview)):
+            if rate and rate_src and dst.has(rate, "input") and src.has(rate_src, "output"):
+                out.append(Link(c.src_unit, rate_src, c.dst_unit, rate))
     return out
 
 
@@ -219,65 +224,81 @@ def export_ssp(
     with zipfile.ZipFile(partial, "w", zipfile.ZIP_DEFLATED) as zf:
         zf.writestr("SystemStructure.ssd", ssd)
         for unit, spec in system.units.items():
-            zf.write(spec.path, sources[unit])
+            zf.writestr(sources[unit], with_start_values(Path(spec.path), spec.parameters, fmus[unit]))
     partial.replace(out)
     return out
 
 
+def with_start_values(fmu: Path, values: dict[str, Any], described: _Described) -> bytes:
+    """The FMU file at ``fmu`` with ``values`` as its parameters' start values: in
+    modelDescription.xml, and, for FMUs built by this project (which read it when they are
+    instantiated), in ``resources/start_values.json``. So the archive runs the scenario in a
+    host that applies none of its parameter bindings (fmpy's SSP master), or only some of
+    them. Another tool's FMU gets only the model description's start values changed."""
+    import io
+    import json
+
+    for key in values:
+        v = described.variables.get(key)
+        if v is None or v.causality != "parameter":
+            raise CosimError(f"{described.name} ({fmu.name}): has no parameter {key!r} (value {values[key]!r})")
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(fmu) as src, zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED) as dst:
+        names = src.namelist()
+        ours = any(name.endswith("_fmu_support.py") and name.startswith("resources/maglev_") for name in names)
+        for item in src.infolist():
+            data = src.read(item.filename)
+            if item.filename == "modelDescription.xml" and values:
+                data = _start_values_xml(data, values)
+            if item.filename != "resources/start_values.json":
+                dst.writestr(item, data)
+        if ours and values:
+            typed = {key: _typed(described.variables[key], value) for key, value in values.items()}
+            dst.writestr("resources/start_values.json", json.dumps(typed, indent=1))
+    return buffer.getvalue()
+
+
+def _typed(variable: Any, value: Any) -> Any:
+    """``value`` as the Python type of the FMU variable (what the FMU's parameter holds)."""
+    return {"Real": float, "Integer": int, "Enumeration": int, "Boolean": bool}.get(variable.type, str)(value)
+
+
+def _start_values_xml(xml: bytes, values: dict[str, Any]) -> bytes:
+    """modelDescription.xml with ``start`` of the variables named in ``values`` replaced."""
+    root = ET.fromstring(xml)
+    for sv in root.find("ModelVariables"):
+        if sv.get("name") in values:
+            value, kind = values[sv.get("name")], sv[0]
+            if kind.tag == "Boolean":
+                text = "true" if value else "false"
+            elif kind.tag == "Real":
+                text = repr(float(value))
+            elif kind.tag in ("Integer", "Enumeration"):
+                text = str(int(value))
+            else:
+                text = str(value)
+            kind.set("start", text)
+    return ET.tostring(root, encoding="UTF-8", xml_declaration=True)
+
+
 # --- running the archive with fmpy --------------------------------------------------------------
-def fmpy_parameter_set(ssp: Path | str) -> Any:
-    """The archive's inline parameter bindings as one fmpy ``ParameterSet``.
-
-    fmpy 0.3.32's ``simulate_ssp`` ignores the ``ParameterBindings`` of the SSD and applies
-    only a ``parameter_set`` argument (names ``component.variable``); its ``set_value``
-    turns the ssv text ``"false"`` into ``True`` and cannot set String variables. So the
-    values are typed here, and String parameters are left out when they equal the FMU's
-    start value (a CosimError otherwise: fmpy could not run that archive faithfully).
-    """
-    from fmpy import read_model_description
-    from fmpy.ssp.ssd import Parameter, ParameterSet, find_components, read_ssd
-
-    ssd = read_ssd(str(ssp))
-    out = ParameterSet(name="maglev")
-    with zipfile.ZipFile(ssp) as zf:
-        for comp in find_components(ssd.system):
-            with zf.open(comp.source) as fmu:
-                md = read_model_description(fmu, validate=False)
-            starts = {v.name: v.start for v in md.modelVariables}
-            for binding in comp.parameterBindings:
-                for pset in binding.parameterValues:
-                    for p in pset.parameters:
-                        value: Any = p.value
-                        if p.type == "Real":
-                            value = float(value)
-                        elif p.type == "Integer":
-                            value = int(value)
-                        elif p.type == "Boolean":
-                            value = value.strip().lower() in ("true", "1")
-                        elif str(starts.get(p.name)) == value:
-                            continue
-                        else:
-                            raise CosimError(
-                                f"{comp.name}.{p.name} = {value!r}: fmpy's SSP simulator cannot set String parameters "
-                                f"(FMU default {starts.get(p.name)!r})"
-                            )
-                        out.parameters.append(Parameter(name=f"{comp.name}.{p.name}", type=p.type, value=value))
-    return out
-
-
 def simulate_with_fmpy(ssp: Path | str, stop_time_s: float, step_s: float) -> dict[str, np.ndarray]:
     """Run the archive with fmpy's SSP master; ``{"time": t, "unit.var": values}``.
 
-    fmpy's simulate_ssp labels each row with the time at the *start* of the step but
-    records the outputs read after it; the times returned here are shifted to the end of
-    the step, so row k holds the outputs at ``(k + 1) * step_s``.
+    fmpy's ``simulate_ssp`` ignores the SSD's parameter bindings and its DefaultExperiment
+    (its own defaults, 1 s in steps of 10 ms, are far too coarse for this system); the
+    archive's FMUs carry the scenario's values as their defaults (:func:`with_start_values`),
+    so the one line ``simulate_ssp("maglev.ssp", stop_time=9.0, step_size=1e-3)`` runs it.
+    It labels each row with the time at the *start* of the step but records the outputs read
+    after it; the times returned here are shifted to the end of the step, so row k holds the
+    outputs at ``(k + 1) * step_s``.
 
     Its ``free_fmu`` unloads each FMU's shared library, which for pythonfmu FMUs may crash
     the interpreter later (docs/interface.md): call this in a process of its own.
     """
     from fmpy.ssp.simulation import simulate_ssp
 
-    rows = simulate_ssp(str(ssp), stop_time=stop_time_s - 0.5 * step_s, step_size=step_s, parameter_set=fmpy_parameter_set(ssp))
+    rows = simulate_ssp(str(ssp), stop_time=stop_time_s - 0.5 * step_s, step_size=step_s)
     data = {name: np.asarray(rows[name], dtype=float) for name in rows.dtype.names}
     data["time"] = data["time"] + step_s
     return data

@@ -8,7 +8,7 @@ user's controller FMU), :func:`scenario_parameters` the FMU parameter values of 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +27,13 @@ class Connection:
     corrector passes set it to the secant rate of the source over the step.
     ``rate_src`` names the source's own output for that rate, exchanged at communication
     points (``None``: the rate input is left at 0 by Jacobi, i.e. the signal is held).
+    ``preview`` / ``preview_src``: the destination input and source output of the signal's
+    rate over the step after the next (the guideway's ``wdot_*_step2``), for a master that
+    reads outputs right after the step and sets inputs only then (``jacobi-plain`` and the
+    generic masters of other tools): the receiver's outputs after the step then follow the
+    source's path instead of one step stale. ``generic_rate = False``: the rate link is made
+    only by masters that exchange at the consistent point; in a generic master it makes the
+    loop unstable (the controller's ``voltage_rate``: docs/interface.md).
     """
 
     src_unit: str
@@ -35,6 +42,16 @@ class Connection:
     dst_var: str
     rate: str | None = None
     rate_src: str | None = None
+    preview: str | None = None
+    preview_src: str | None = None
+    generic_rate: bool = True
+
+    def for_scheme(self, scheme: str) -> Connection:
+        """The links a master of ``scheme`` makes: ``jacobi-plain`` (a generic master) moves
+        previews and no rate marked ``generic_rate = False``; the others no preview."""
+        if scheme == "jacobi-plain":
+            return self if self.generic_rate else replace(self, rate_src=None)
+        return replace(self, preview=None, preview_src=None)
 
 
 @dataclass
@@ -59,20 +76,22 @@ def array_names(name: str, n: int) -> list[str]:
 def default_connections(controller_rates: bool = True) -> list[Connection]:
     """The wiring of docs/interface.md: surface -> vehicle -> controller -> vehicle -> guideway."""
     conns: list[Connection] = []
-    for name, rate, n in (("w_magnet", "wdot_magnet", N_MAGNETS), ("w_sensor", "wdot_sensor", N_CIRCUITS)):
-        for v, r in zip(array_names(name, n), array_names(rate, n)):
-            conns.append(Connection("guideway", v, "vehicle", v, rate=r, rate_src=r))
+    for point, n in (("magnet", N_MAGNETS), ("sensor", N_CIRCUITS)):
+        names = (array_names(f"w_{point}", n), array_names(f"wdot_{point}", n), array_names(f"wdot_{point}_step2", n))
+        for v, r, r2 in zip(*names):
+            conns.append(Connection("guideway", v, "vehicle", v, rate=r, rate_src=r, preview=r2, preview_src=r2))
     for v, r in zip(array_names("force", N_MAGNETS), array_names("force_rate", N_MAGNETS)):
         conns.append(Connection("vehicle", v, "guideway", v, rate=r, rate_src=r))
     for i in range(N_CIRCUITS):
         acc, gap = f"acc[{i + 1}]", f"gap[{i + 1}]"
         if controller_rates:
-            conns.append(Connection("vehicle", acc, "controller", acc, rate=f"acc_rate[{i + 1}]"))
+            conns.append(Connection("vehicle", acc, "controller", acc, rate=f"acc_rate[{i + 1}]", rate_src=f"acc_rate[{i + 1}]"))
             conns.append(Connection("vehicle", gap, "controller", gap, rate=f"gap_rate[{i + 1}]", rate_src=f"gap_rate[{i + 1}]"))
         else:
             conns.append(Connection("vehicle", acc, "controller", acc))
             conns.append(Connection("vehicle", gap, "controller", gap))
-        conns.append(Connection("controller", f"voltage[{i + 1}]", "vehicle", f"voltage[{i + 1}]", rate=f"voltage_rate[{i + 1}]"))
+        voltage, rate = f"voltage[{i + 1}]", f"voltage_rate[{i + 1}]"
+        conns.append(Connection("controller", voltage, "vehicle", voltage, rate=rate, rate_src=rate, generic_rate=False))
     return conns
 
 

@@ -163,8 +163,13 @@ def test_model_structure_declares_true_feedthrough(fmus: dict[str, Path]) -> Non
     assert out["gap[2]"] == ["w_sensor[2]"]
     assert out["acc[1]"] == out["bogie_acc[1]"] == [f"w_magnet[{k}]" for k in range(1, 5)]
     assert out["carbody_acc"] == [] and out["current[1]"] == [] and out["x_magnet[16]"] == []
-    assert set(out["force_rate[3]"]) == {"w_magnet[3]", "wdot_magnet[3]", "voltage[2]", "w_sensor[2]", "wdot_sensor[2]"}
-    assert units["force[1]"] == "N" and units["acc[1]"] == "m/s2"
+    inputs = {d for deps in out.values() for d in deps}
+    assert len(inputs) == 88  # 64 inputs with their rates, and the 24 previews of the surface
+    # the rate outputs are secants of a lookahead that integrates the whole vehicle: every input
+    assert set(out["force_rate[3]"]) == set(out["acc_rate[8]"]) == set(out["gap_rate[1]"]) == inputs
+    assert units["force[1]"] == "N" and units["acc[1]"] == "m/s2" and units["acc_rate[1]"] == "m/s3"
+    out, _, _ = _structure(fmus["controller"])
+    assert out["voltage_rate[3]"] == ["acc[3]", "gap[3]", "acc_rate[3]", "gap_rate[3]"]
 
 
 def test_vehicle_dependencies_match_numerical_feedthrough(fmus: dict[str, Path], unzipped: dict[str, str]) -> None:
@@ -187,8 +192,16 @@ def test_vehicle_dependencies_match_numerical_feedthrough(fmus: dict[str, Path],
             f.set({name: old})
             for o in np.flatnonzero(moved):
                 observed[outputs[o]].add(name)
+        rates = ("gap_rate", "force_rate", "acc_rate")
         for name in outputs:
-            assert observed[name] == set(declared[name]), name
+            if name.startswith(rates):  # secants of the lookahead: declared on every input
+                assert observed[name] and observed[name] <= set(declared[name]), name
+            elif name == "contact_magnet":  # a magnet's number: it changes only when a gap closes
+                assert not observed[name], name
+            else:
+                assert observed[name] == set(declared[name]), name
+        # the lookahead reaches the voltage and the surface of the magnet's own circuit
+        assert {"voltage[2]", "w_magnet[3]", "wdot_magnet[3]", "w_sensor[2]", "wdot_sensor[2]"} <= observed["force_rate[3]"]
     finally:
         f.free()
 
@@ -221,25 +234,44 @@ def _vehicle_inputs(n: int) -> veh.VehicleInputs:
 
 
 @pytest.mark.parametrize("em", ["nonlinear", "linear"])
-def test_vehicle_fmu_matches_model(fmus: dict[str, Path], unzipped: dict[str, str], em: str) -> None:
+@pytest.mark.parametrize("rates", ["secant", "derivative"])
+def test_vehicle_fmu_matches_model(fmus: dict[str, Path], unzipped: dict[str, str], em: str, rates: str) -> None:
+    """Every output against the model module; the rate outputs as the secants over the step
+    ahead (the model integrated a step on with the inputs as lines) or as the derivatives."""
     p = veh.VehicleParams(em_model=em)
-    f = make(fmus, unzipped, "vehicle", {"em_model": em, "x_car0": 12.5, "speed": 50.0})
+    f = make(fmus, unzipped, "vehicle", {"em_model": em, "x_car0": 12.5, "speed": 50.0, "rate_outputs": rates})
     y = np.zeros(veh.STATE_SIZE)
     try:
         for n in range(N_STEPS):
             u = _vehicle_inputs(n)
-            for name in ("voltage", "w_magnet", "wdot_magnet", "w_sensor", "wdot_sensor"):
+            for name in ("voltage", "voltage_rate", "w_magnet", "wdot_magnet", "w_sensor", "wdot_sensor"):
                 f.set_array(name, getattr(u, name))
             r = veh.respond(y, u.w_magnet, u.w_sensor, u.wdot_sensor, p)
             _, qd, di = veh.split_state(y)
-            didt = veh.current_rate(di, r.sensor_gap, r.sensor_gap_rate, u.voltage, p)
-            rate = veh.magnet_force_rate(di, didt, r.magnet_gap, p.matrices.magnet @ qd - u.wdot_magnet, p)
+            if rates == "derivative":
+                didt = veh.current_rate(di, r.sensor_gap, r.sensor_gap_rate, u.voltage, p)
+                force_rate = veh.magnet_force_rate(di, didt, r.magnet_gap, p.matrices.magnet @ qd - u.wdot_magnet, p)
+                gap_rate = r.sensor_gap_rate
+                acc_rate = p.matrices.sensor @ veh.acceleration_rate(y, r.qdd, force_rate, p)
+            else:
+                end = veh.VehicleInputs(
+                    voltage=u.voltage + u.voltage_rate * DT,
+                    w_magnet=u.w_magnet + u.wdot_magnet * DT,
+                    wdot_magnet=u.wdot_magnet,
+                    w_sensor=u.w_sensor + u.wdot_sensor * DT,
+                    wdot_sensor=u.wdot_sensor,
+                )
+                r1 = veh.respond(veh.advance(y, u, DT, p), end.w_magnet, end.w_sensor, end.wdot_sensor, p)
+                force_rate = (r1.force - r.force) / DT
+                gap_rate = (r1.sensor_gap - r.sensor_gap) / DT
+                acc_rate = (r1.sensor_acc - r.sensor_acc) / DT
             assert close(f.get("force", 16), r.force)
-            assert close(f.get("force_rate", 16), rate)
+            assert close(f.get("force_rate", 16), force_rate, 1e-7)
             assert close(f.get("airgap", 16), r.magnet_gap)
             assert close(f.get("gap", 8), r.sensor_gap)
-            assert close(f.get("gap_rate", 8), r.sensor_gap_rate)
+            assert close(f.get("gap_rate", 8), gap_rate, 1e-7)
             assert close(f.get("acc", 8), r.sensor_acc)
+            assert close(f.get("acc_rate", 8), acc_rate, 1e-7)
             assert close(f.get("bogie_acc", 4), r.qdd[2:6])
             assert close(f.get("carbody_acc"), r.qdd[0]) and close(f.get("carbody_pitch_acc"), r.qdd[1])
             assert close(f.get("current", 8), di)
@@ -249,6 +281,25 @@ def test_vehicle_fmu_matches_model(fmus: dict[str, Path], unzipped: dict[str, st
         assert np.max(np.abs(y[veh.N_DOF : 2 * veh.N_DOF])) > 1e-4  # the inputs did move the vehicle
     finally:
         f.free()
+
+
+def test_vehicle_acceleration_rate_is_the_derivative_of_the_accelerations() -> None:
+    """The jerk of ``acceleration_rate`` against central differences of ``respond`` along
+    the vehicle's own path (voltages and surface held), linear and nonlinear."""
+    for em in ("nonlinear", "linear"):
+        p = veh.VehicleParams(em_model=em)
+        u = _vehicle_inputs(7)
+        u = veh.VehicleInputs(voltage=u.voltage, w_magnet=u.w_magnet, w_sensor=u.w_sensor)  # held: no surface rate
+        y = veh.advance(np.zeros(veh.STATE_SIZE), u, 0.02, p, 20)  # a state off equilibrium
+        r = veh.respond(y, u.w_magnet, u.w_sensor, u.wdot_sensor, p)
+        _, qd, di = veh.split_state(y)
+        didt = veh.current_rate(di, r.sensor_gap, r.sensor_gap_rate, u.voltage, p)
+        force_rate = veh.magnet_force_rate(di, didt, r.magnet_gap, p.matrices.magnet @ qd, p)
+        jerk = veh.acceleration_rate(y, r.qdd, force_rate, p)
+        h = 1e-6
+        ahead, behind = (veh.respond(veh.advance(y, u, d, p), u.w_magnet, u.w_sensor, u.wdot_sensor, p) for d in (h, -h))
+        assert close(jerk, (ahead.qdd - behind.qdd) / (2 * h), 1e-6), em
+        assert np.abs(jerk).max() > 1.0  # not trivially zero
 
 
 def test_guideway_fmu_matches_model(fmus: dict[str, Path], unzipped: dict[str, str]) -> None:
@@ -267,6 +318,7 @@ def test_guideway_fmu_matches_model(fmus: dict[str, Path], unzipped: dict[str, s
     q = np.zeros(p.state_shape)
     qd = np.zeros(p.state_shape)
     f0 = veh.VehicleParams().static_magnet_force_n
+    last_force = last_rate = np.zeros(16)  # the load line of the last step
     try:
         for n in range(N_STEPS):
             t = n * DT
@@ -275,15 +327,26 @@ def test_guideway_fmu_matches_model(fmus: dict[str, Path], unzipped: dict[str, s
             f.set_array("force", force)
             f.set_array("force_rate", force_rate)
             xc = x_car0 + speed * t
-            xs = xc + np.concatenate((rel.magnet_x_m, rel.sensor_x_m))
-            s = gw.surface(gw.modal_points(xs, p), xs, q, qd, speed, irr)
-            assert close(f.get("w_magnet", 16), s.w[:16]) and close(f.get("wdot_magnet", 16), s.wdot[:16])
-            assert close(f.get("w_sensor", 8), s.w[16:]) and close(f.get("wdot_sensor", 8), s.wdot[16:])
+            points = np.concatenate((rel.magnet_x_m, rel.sensor_x_m))
+            s = gw.surface(gw.modal_points(xc + points, p), xc + points, q, qd, speed, irr)
+            assert close(f.get("w_magnet", 16), s.w[:16]) and close(f.get("w_sensor", 8), s.w[16:])
             if n:
+                # the surface over the next two steps, the girders loaded as in the last step
+                w, qq, qqd = s.w, q, qd
+                for k, suffix in ((0, ""), (1, "_step2")):
+                    load = last_force + last_rate * ((k + 1) * DT)
+                    qq, qqd = gw.advance(qq, qqd, xc + k * speed * DT + rel.magnet_x_m, speed, load, last_rate, DT, p)
+                    x_end = xc + (k + 1) * speed * DT + points
+                    w_end = gw.surface(gw.modal_points(x_end, p), x_end, qq, qqd, speed, irr).w
+                    rate = (w_end - w) / DT
+                    assert close(f.get(f"wdot_magnet{suffix}", 16), rate[:16], 1e-7), suffix
+                    assert close(f.get(f"wdot_sensor{suffix}", 8), rate[16:], 1e-7), suffix
+                    w = w_end
                 assert close(f.get("deflection_mid"), gw.midspan_deflection(q, p))
                 assert close(f.get("moment_mid"), gw.midspan_moment(q, p))
             f.step()
             q, qd = gw.advance(q, qd, xc + rel.magnet_x_m, speed, force, force_rate, DT, p)
+            last_force, last_rate = force, force_rate
         assert gw.midspan_deflection(q, p) > 1e-4  # the loads did bend span 2 (0-based 1)
     finally:
         f.free()
@@ -371,7 +434,8 @@ def test_state_get_set_and_serialise_round_trip(fmus: dict[str, Path], unzipped:
         ("vehicle", {"z0": -0.001}, "nominal_gap_m"),
         ("vehicle", {"em_model": "quadratic"}, "em_model"),
         ("guideway", {"profile": "KIMM09"}, "KIMM09"),
-        ("guideway", {"monitor_span": 4}, "monitor_span"),
+        ("guideway", {"n_spans": 3, "monitor_span": 4}, "monitor_span"),
+        ("vehicle", {"rate_outputs": "smooth"}, "rate_outputs"),
         ("controller", {"T4": 0.0}, "T4"),
     ],
 )
@@ -400,7 +464,7 @@ def test_contact_with_the_rail_stops_the_step(fmus: dict[str, Path], unzipped: d
         f.set_array("w_magnet", np.r_[np.zeros(5), 0.009, np.zeros(10)])  # rail 9 mm down at magnet 6
         with pytest.raises(FMICallException):
             f.step()
-        assert f.slave.getInteger([f.variables["contact_magnet"].valueReference]) == [6]
+        assert f.slave.getReal([f.variables["contact_magnet"].valueReference]) == [6.0]
         assert any("magnet 6 (bogie 2) touched the rail" in m for *_, m in LOG), LOG
     finally:
         f.free()

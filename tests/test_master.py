@@ -36,22 +36,29 @@ def short_runs() -> tuple[Scenario, object]:
 
 
 def test_short_run_agrees_with_monolithic(short_runs) -> None:
-    """Gauss-Seidel with secant rates at 1 ms: gap, car body, deflection and current
-    within 0.5 % of peak; plain Jacobi within 2 % on the same three."""
+    """At 1 ms: Gauss-Seidel with secant rates, and our Jacobi at the consistent point with
+    the FMUs' lookahead secants, within 0.1 % of peak on gap, car body, deflection and
+    current, 2 % on bogie acceleration, 6 % on voltage; the generic Jacobi of other tools
+    (jacobi-plain) within issue 11's targets: 2 %, bogie 5 %, voltage 25 %."""
     sc, mono = short_runs
-    gs = largest_differences(run_cosim(sc, progress=False, scheme="gauss-seidel"), mono)
-    assert max(gs["airgap"], gs["carbody_acc"], gs["deflection_mid"], gs["current"]) < 0.005, gs
-    jac = largest_differences(run_cosim(sc, progress=False, scheme="jacobi"), mono)
-    assert max(jac["airgap"], jac["carbody_acc"], jac["deflection_mid"]) < 0.02, jac
-    # the ordering matters: Gauss-Seidel with secants beats Jacobi on every response
-    assert all(gs[k] < jac[k] for k in gs), (gs, jac)
+    for scheme in ("gauss-seidel", "jacobi"):
+        d = largest_differences(run_cosim(sc, progress=False, scheme=scheme), mono)
+        assert max(d["airgap"], d["carbody_acc"], d["deflection_mid"], d["current"]) < 0.001, (scheme, d)
+        assert d["bogie_acc"] < 0.02 and d["voltage"] < 0.06, (scheme, d)
+    plain = largest_differences(run_cosim(sc, progress=False, scheme="jacobi-plain"), mono)
+    assert max(plain["airgap"], plain["carbody_acc"], plain["deflection_mid"], plain["current"]) < 0.02, plain
+    assert plain["bogie_acc"] < 0.05 and plain["voltage"] < 0.25, plain
 
 
-def test_corrector_pass_with_rollback_reduces_voltage_error(short_runs) -> None:
+def test_corrector_passes_with_rollback_reduce_the_remaining_error(short_runs) -> None:
+    """Two corrector passes (FMU states set back, the step repeated with the secants of the
+    previous pass) move the result toward the monolithic one: bogie acceleration and
+    voltage, the responses with the largest error left, improve."""
     sc, mono = short_runs
     plain = largest_differences(run_cosim(sc, progress=False, iterations=0), mono)
-    corrected = largest_differences(run_cosim(sc, progress=False, iterations=1), mono)
-    assert corrected["voltage"] < 0.5 * plain["voltage"], (plain, corrected)
+    corrected = largest_differences(run_cosim(sc, progress=False, iterations=2), mono)
+    assert corrected["bogie_acc"] < 0.7 * plain["bogie_acc"], (plain, corrected)
+    assert corrected["voltage"] < 0.95 * plain["voltage"], (plain, corrected)
 
 
 @pytest.mark.slow
@@ -79,10 +86,12 @@ def test_exchange_order_follows_declared_dependencies() -> None:
     finally:
         cosim.free()
     # the surface first (the vehicle's outputs feed through from it), the controller's
-    # voltage only after it got the accelerations, the forces last (force_rate needs the voltage)
+    # voltage only after it got the accelerations; the forces need the surface only (their
+    # rate, read with them, takes the voltage as it stands: orchestrator/exchange.py)
     assert order.index(("guideway", "vehicle")) < order.index(("vehicle", "controller"))
     assert order.index(("vehicle", "controller")) < order.index(("controller", "vehicle"))
-    assert order.index(("controller", "vehicle")) < order.index(("vehicle", "guideway"))
+    assert order.index(("guideway", "vehicle")) < order.index(("vehicle", "guideway"))
+    assert len(order) == 4  # one transfer per pair of units: rates ride with their values
 
 
 def _stub_unit(outputs: dict[str, set[str] | None], inputs: list[str]) -> SimpleNamespace:

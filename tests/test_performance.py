@@ -207,7 +207,7 @@ def test_fmu_batched_get_and_set_match_the_per_variable_calls(fmu_scripts_in_pro
             unit.do_step(0.0, 1e-3)
         assert a.get_real(outputs) == Fmi2Slave.get_real(a, outputs) == Fmi2Slave.get_real(b, outputs)
         assert a.get_real(outputs[::-3]) == Fmi2Slave.get_real(b, outputs[::-3])
-    setup = gfmu.build_setup({**gfmu.MaglevGuideway(instance_name="c")._par, "n_spans": 4}, gw.PROFILE_DIR)
+    setup = gfmu.build_setup({**gfmu.MaglevGuideway(instance_name="c")._par, "n_spans": 4, "monitor_span": 2}, gw.PROFILE_DIR)
     q, qd = RNG.normal(size=(4, 5)) * 1e-3, RNG.normal(size=(4, 5)) * 1e-2
     for x_car in (-10.0, 5.0, 30.0, 97.0, 120.0):
         out = gfmu.guideway_outputs(q, qd, x_car, setup)
@@ -242,14 +242,26 @@ def test_fast_magnet_gap_is_the_one_of_respond() -> None:
         assert np.array_equal(p.fast.magnet_gap(y, w), p.fast.respond(y, w, np.zeros(8), np.zeros(8)).magnet_gap)
 
 
-def test_vehicle_fmu_partial_output_updates_match_a_full_evaluation() -> None:
-    """The vehicle FMU recomputes after a setReal only what the changed inputs reach (and,
-    for force_rate, only when it is read); every read must equal a fresh evaluation."""
-    from fmus.vehicle.maglev_vehicle_fmu import MaglevVehicle, vehicle_outputs
+@pytest.mark.parametrize("rates", ["secant", "derivative"])
+def test_vehicle_fmu_partial_output_updates_match_a_full_evaluation(rates: str) -> None:
+    """The vehicle FMU recomputes after a setReal only what the changed inputs reach (and
+    the rate outputs only when they are read); every read must equal a fresh evaluation,
+    also after a step, before new inputs (the inputs then stand extrapolated)."""
+    from fmus.vehicle.maglev_vehicle_fmu import MaglevVehicle, look_ahead, secant_rates, vehicle_core, vehicle_outputs
 
     v = MaglevVehicle(instance_name="v")
+    v._par["rate_outputs"] = rates
     v.setup_experiment(0.0)
     v.exit_initialization_mode()
+
+    def fresh_outputs() -> dict:
+        u, x = v._extrapolated_inputs(), v._car_position(v._t)
+        if rates == "derivative":
+            return vehicle_outputs(v._y, u, x, v.params())
+        core = vehicle_core(v._y, u, x, v.params())
+        ahead = look_ahead(v._y, u, v._car_position(v._t + v._step_hint), v._step_hint, v._par, v.params())
+        return {**core, **secant_rates(core, ahead)}
+
     inputs = ("voltage", "w_magnet", "wdot_magnet", "w_sensor", "wdot_sensor", "voltage_rate")
     refs = {k: [vr for vr, (key, _i) in v._in_slot.items() if key == k] for k in inputs}
     outputs = list(v._out_slot)
@@ -262,8 +274,7 @@ def test_vehicle_fmu_partial_output_updates_match_a_full_evaluation() -> None:
             values = [float(getattr(v._u, v._in_slot[vr][0])[v._in_slot[vr][1]]) for vr in vrs]
         v.set_real(vrs, list(values))
         got = v.get_real(some if n % 3 == 0 else outputs)
-        fresh = vehicle_outputs(v._y, v._u, v._car_position(v._t), v.params())
-        flat = v._concatenate_outputs(fresh)
+        flat = v._concatenate_outputs(fresh_outputs())
         expected = flat.take(v._get_plans[tuple(some if n % 3 == 0 else outputs)]).tolist()
         assert got == expected
         if n % 7 == 6:
@@ -283,10 +294,8 @@ def test_cosim_batched_exchange_matches_the_straightforward_one(monkeypatch: pyt
                 src, dst = self.units[tr.src], self.units[tr.dst]
                 values = src.get(tr.src_refs)
                 dst.set(tr.dst_refs, values)
-                if tr.rate_src_refs:
-                    dst.set(tr.rate_dst_refs, src.get(tr.rate_src_refs))
-                elif tr.secant_dst_refs:
-                    dst.set(tr.secant_dst_refs, np.zeros(len(tr.secant_dst_refs)))
+                dst.set(tr.rate_dst_refs, src.get(tr.rate_src_refs))
+                dst.set(tr.zero_refs, np.zeros(len(tr.zero_refs)))
                 moved[n] = values
             self._last_exchange = moved
             self._fresh = False  # sample() reads every channel
@@ -313,7 +322,7 @@ def test_cosim_batched_exchange_matches_the_straightforward_one(monkeypatch: pyt
     fast_get = fmu_unit.FmuUnit.get
 
     def uncached_get(self: fmu_unit.FmuUnit, refs: list[int]) -> np.ndarray:
-        self._read = None  # every read goes to the FMU
+        self._read.clear()  # every read goes to the FMU
         return fast_get(self, refs)
 
     sc = load_scenario(Path(__file__).resolve().parents[1] / "scenarios" / "quick_100m.toml")

@@ -81,7 +81,9 @@ def test_pid_fmu_is_valid_and_declares_its_feedthrough() -> None:
     assert validate({"pid": path}) == {"pid": []}
     md = read_model_description(str(path))
     deps = {u.variable.name: sorted(d.name for d in u.dependencies) for u in md.outputs}
-    assert deps == {f"voltage[{c}]": [f"acc[{c}]", f"gap[{c}]"] for c in range(1, 9)}
+    expected = {f"voltage[{c}]": [f"acc[{c}]", f"gap[{c}]"] for c in range(1, 9)}
+    expected |= {f"voltage_rate[{c}]": [f"acc[{c}]", f"acc_rate[{c}]", f"gap[{c}]", f"gap_rate[{c}]"] for c in range(1, 9)}
+    assert deps == expected
     units = {v.name: v.unit for v in md.modelVariables}
     assert units["kp"] == "V/m" and units["Tf"] == "s" and units["voltage[1]"] == "V" and units["gap[1]"] == "m"
 

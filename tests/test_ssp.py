@@ -2,8 +2,8 @@
 
 fmpy 0.3.32's ``simulate_ssp`` is a plain fixed-step Jacobi master: every FMU steps with
 the inputs it has, then all outputs are read and passed on. It is compared, to rounding,
-with our FMU layer running that same exchange rule (:func:`run_outputs_after_step`); our
-own Jacobi exchanges at the consistent point and is a different scheme (test_libcosim.py).
+with our FMU layer running that same exchange rule (:func:`run_outputs_after_step`); its
+accuracy against the monolithic engine is checked in tests/test_generic_masters.py.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import pytest
 
 from orchestrator.cli import main
 from orchestrator.scenario import Scenario
-from orchestrator.ssp import NS, export_ssp, fmpy_parameter_set, run_outputs_after_step
+from orchestrator.ssp import NS, export_ssp, run_outputs_after_step
 from orchestrator.system import default_connections, scenario_parameters, system_for_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -53,11 +53,18 @@ def test_archive_structure(archive: Path) -> None:
         for c in root.iterfind(".//ssd:Connection", NS)
     }
     expected = set()
-    for c in default_connections():
+    for c in (c.for_scheme("jacobi-plain") for c in default_connections()):  # as a generic master links them
         expected.add((c.src_unit, c.src_var, c.dst_unit, c.dst_var))
         if c.rate_src:
             expected.add((c.src_unit, c.rate_src, c.dst_unit, c.rate))
-    assert conns == expected and len(conns) == 112
+        if c.preview_src:
+            expected.add((c.src_unit, c.preview_src, c.dst_unit, c.preview))
+    # 64 values; the rates of the surface (24), forces (16), accelerations and gaps (16), but
+    # not the voltage's (it destabilises a generic master); the surface's previews (24)
+    assert conns == expected and len(conns) == 144
+    assert ("vehicle", "acc_rate[3]", "controller", "acc_rate[3]") in conns
+    assert ("guideway", "wdot_magnet_step2[7]", "vehicle", "wdot_magnet_step2[7]") in conns
+    assert not any(sv.startswith("voltage_rate") for _s, sv, _d, _dv in conns)
     for unit, comp in comps.items():
         kinds = {c.get("name"): c.get("kind") for c in comp.iterfind("ssd:Connectors/ssd:Connector", NS)}
         assert all(comp.find(f"ssd:Connectors/ssd:Connector[@name='{n}']/ssc:Real", NS) is not None for n in kinds)
@@ -69,15 +76,38 @@ def test_archive_structure(archive: Path) -> None:
     force = comps["vehicle"].find("ssd:Connectors/ssd:Connector[@name='force[1]']/ssc:Real", NS)
     assert force.get("unit") == "N"
     params = scenario_parameters(Scenario.from_dict(SHORT))
-    bound = {p.name: p for p in fmpy_parameter_set(archive).parameters}
-    assert bound["guideway.n_spans"].value == 3 and bound["guideway.rigid"].value is False
-    assert bound["vehicle.x_car0"].value == params["vehicle"]["x_car0"]
-    assert "vehicle.em_model" not in bound  # a String at its default: fmpy cannot set it, need not
     n_values = len(root.findall(".//ssv:Parameter", NS))
     assert n_values == sum(len(p) for p in params.values())
     experiment = root.find("ssd:DefaultExperiment", NS)
     assert float(experiment.get("stopTime")) == STOP_S
     assert ssd.system.name == "maglev"
+
+
+def test_archive_fmus_carry_the_scenario_as_their_defaults(archive: Path, tmp_path: Path) -> None:
+    """Each FMU in the archive has the scenario's values as the start values of its model
+    description and, for our FMUs, in resources/start_values.json, which an instance takes
+    as its defaults: a host that applies no parameter binding runs the scenario."""
+    import json
+
+    from fmpy import read_model_description
+
+    params = scenario_parameters(Scenario.from_dict(SHORT))
+    assert params["guideway"]["n_spans"] == 3  # not the FMU's default (30): the check below can fail
+    with zipfile.ZipFile(archive) as zf:
+        for unit in ("vehicle", "guideway", "controller"):
+            fmu = tmp_path / f"{unit}.fmu"
+            fmu.write_bytes(zf.read(f"resources/maglev_{unit}.fmu"))
+            starts = {v.name: v.start for v in read_model_description(str(fmu)).modelVariables}
+            with zipfile.ZipFile(fmu) as inner:
+                shipped = json.loads(inner.read("resources/start_values.json"))
+            assert shipped == params[unit], unit
+            for key, value in params[unit].items():
+                if isinstance(value, bool):
+                    assert starts[key] == ("true" if value else "false"), (unit, key)
+                elif isinstance(value, str):
+                    assert starts[key] == value, (unit, key)
+                else:
+                    assert float(starts[key]) == value, (unit, key)
 
 
 def test_fmpy_runs_the_archive(archive: Path, tmp_path: Path) -> None:
@@ -114,7 +144,7 @@ def test_export_ssp_command(tmp_path: Path, capsys) -> None:
     scenario_file.write_text("[run]\nrun_length_m = 30.0\n[guideway]\nn_spans = 2\nmonitor_span = 1\n")
     out = tmp_path / "x.ssp"
     assert main(["export-ssp", str(scenario_file), "--out", str(out)]) == 0
-    assert "112 connections" in capsys.readouterr().err
+    assert "144 connections" in capsys.readouterr().err
     with zipfile.ZipFile(out) as zf:
         root = ET.fromstring(zf.read("SystemStructure.ssd"))
     stop = float(root.find("ssd:DefaultExperiment", NS).get("stopTime"))

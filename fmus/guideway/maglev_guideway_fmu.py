@@ -28,6 +28,11 @@ import maglev_guideway_model as model  # noqa: E402 - must follow the sys.path e
 import fmus.maglev_fmu_support as support  # noqa: E402 - in the FMU: maglev_guideway_fmu_support (fmus/build.py)
 
 N_LOADS = 16  # magnets of the vehicle
+# Without any parameter set the FMU is the paper's Fig. 7 guideway (with the model's other
+# defaults: ratio 3000, 5 modes, KIMM02, 300 km/h), so a host that drops the parameters of an
+# SSP still runs the paper's case: 30 spans of 25 m, the middle one monitored.
+FIG7_N_SPANS = 30
+FIG7_MONITOR_SPAN = 15
 N_POINTS = 8  # gap sensors of the vehicle
 DEFAULT_SPEED_M_S = 300.0 / 3.6
 # Default geometry of the vehicle (MODEL.md): bogie centres a_j plus magnet offsets e_k and
@@ -50,14 +55,14 @@ class MaglevGuideway(support.MaglevSlave):
         d = model.GuidewayParams()
         self._par: dict[str, Any] = {
             "span_length": d.span_length_m,
-            "n_spans": d.n_spans,
+            "n_spans": FIG7_N_SPANS,
             "n_modes": d.n_modes,
             "mass_per_length": d.mass_per_length_kg_m,
             "first_frequency": d.first_frequency_hz,
             "deflection_ratio": 0,
             "damping_ratio": d.damping_ratio,
             "rigid": d.rigid,
-            "monitor_span": d.monitor_span + 1,
+            "monitor_span": FIG7_MONITOR_SPAN,
             "profile": "KIMM02",
             "profile_scale": 1.0,
             "fade_in_length": 10.0,
@@ -70,9 +75,13 @@ class MaglevGuideway(support.MaglevSlave):
         self._setup: GuidewaySetup | None = None
         self._force = np.zeros(N_LOADS)
         self._force_rate = np.zeros(N_LOADS)
+        # the load signal of the last step at its end (force, rate): the lookahead continues it
+        self._last_load: tuple[np.ndarray, np.ndarray] = (np.zeros(N_LOADS), np.zeros(N_LOADS))
+        self._load_time = 0.0  # the start of the last step
         self._q = np.zeros((0, 0))
         self._qd = np.zeros((0, 0))
         self._register()
+        self.load_start_values()
 
     # --- variable registration and the hooks of support.MaglevSlave ---------------------------
     def parameters_changed(self) -> None:
@@ -102,16 +111,19 @@ class MaglevGuideway(support.MaglevSlave):
         for i in range(N_POINTS):
             P(f"x_sensor_rel[{i + 1}]", "m", f"position of sensor {i + 1} ahead of the car centre")
         P("max_substep", "s", "longest RK4 sub-step inside one doStep")
+        self.add_rate_outputs_parameter()
 
         self.add_input_array("force", N_LOADS, "N", "magnet force on the rail, down +, total incl. F_m0", key="_force")
-        text = "time rate of force, to extrapolate it inside a step (0: hold)"
-        self.add_input_array("force_rate", N_LOADS, "N/s", text, key="_force_rate")
+        text = "time rate of force: force follows force + force_rate*(t - t_set) until set again (0: held)"
+        self.add_input_array("force_rate", N_LOADS, "N/s", text, key="_force_rate", rate_of="_force")
 
         outputs = [
             ("w_magnet", N_LOADS, "m", "surface displacement (girder deflection + irregularity) under the magnet, down +"),
-            ("wdot_magnet", N_LOADS, "m/s", "rate of w_magnet seen by the moving magnet"),
+            ("wdot_magnet", N_LOADS, "m/s", "rate of w_magnet over the next step, seen by the moving magnet"),
+            ("wdot_magnet_step2", N_LOADS, "m/s", "rate of w_magnet over the step after the next"),
             ("w_sensor", N_POINTS, "m", "surface displacement under the sensor, down +"),
-            ("wdot_sensor", N_POINTS, "m/s", "rate of w_sensor seen by the moving sensor"),
+            ("wdot_sensor", N_POINTS, "m/s", "rate of w_sensor over the next step, seen by the moving sensor"),
+            ("wdot_sensor_step2", N_POINTS, "m/s", "rate of w_sensor over the step after the next"),
             ("x_magnet", N_LOADS, "m", "track position where the guideway applies magnet load"),
             ("x_sensor", N_POINTS, "m", "track position where the guideway reports the sensor surface"),
         ]
@@ -139,34 +151,66 @@ class MaglevGuideway(support.MaglevSlave):
 
     def _outputs(self) -> dict[str, np.ndarray]:
         if self._out is None:
-            s = self.setup()
-            geometry = s.cache.output(self._t, self._t0)
-            self._out = guideway_outputs(self._q, self._qd, s.car_position(self._t - self._t0), s, geometry)
+            s, t, h = self.setup(), self._t, self._step_hint
+            out = guideway_outputs(self._q, self._qd, s.car_position(t - self._t0), s, s.cache.output(t, self._t0))
+            # wdot_*, wdot_*_step2: the secants of the surface over the next two steps, the
+            # girders integrated on with the load path of the last step (so they depend on no
+            # input): a point that crosses a support within a step sees the slope change there
+            force, rate = self._last_load
+            q, qd, w = self._q, self._qd, {key: out[f"w_{key}"] for key in ("magnet", "sensor")}
+            for key in w:  # rate_outputs = "derivative": the rate now, also as the preview
+                out[f"wdot_{key}_step2"] = out[f"wdot_{key}"]
+            for k, suffix in ((0, ""), (1, "_step2")) if self.secant_rates() else ():
+                start = t + k * h
+                q, qd = self._advance(q, qd, start, h, force + rate * (start - self._load_time), rate)
+                ahead = guideway_outputs(q, qd, s.car_position(start + h - self._t0), s, s.cache.output(start + h, self._t0))
+                for key in w:
+                    out[f"wdot_{key}{suffix}"] = (ahead[f"w_{key}"] - w[key]) / h
+                    w[key] = ahead[f"w_{key}"]
+            self._out = out
         return self._out
+
+    def _advance(
+        self, q: np.ndarray, qd: np.ndarray, t: float, h: float, force: np.ndarray, force_rate: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The modal state ``(q, qd)`` after a step of ``h`` [s] from ``t`` with loads ``force + force_rate * tau``."""
+        s = self.setup()
+        n = support.substeps(h, s.max_substep_s)
+        x0 = s.car_position(t - self._t0) + s.magnet_rel_m
+        geometry = s.cache.step(t, h, n, self._t0)
+        return model.advance(q, qd, x0, s.speed_m_s, force, force_rate, h, s.params, n, geometry)
 
     def _parameter_problems(self) -> list[str]:
         try:
             self.setup()
         except (ValueError, OSError) as exc:
-            return str(exc).split("; ")
-        return []
+            return str(exc).split("; ") + self.rate_outputs_problems()
+        return self.rate_outputs_problems()
 
     # --- FMI functions ----------------------------------------------------------------------
     def do_step(self, current_time: float, step_size: float) -> bool:
-        s = self.setup()
-        n = support.substeps(step_size, s.max_substep_s)
-        x0 = s.car_position(current_time - self._t0) + s.magnet_rel_m
-        geometry = s.cache.step(current_time, step_size, n, self._t0)
-        q, qd = model.advance(self._q, self._qd, x0, s.speed_m_s, self._force, self._force_rate, step_size, s.params, n, geometry)
+        force = self.effective_input("_force")
+        q, qd = self._advance(self._q, self._qd, current_time, step_size, force, self._force_rate)
         if not (np.all(np.isfinite(q)) and np.all(np.isfinite(qd))):
             self.log_error(f"t = {current_time + step_size:.6f} s: girder state became non-finite; step rejected")
             return False
         self._q, self._qd, self._t, self._out = q, qd, current_time + step_size, None
+        # copies: the input arrays are set in place, and the lookahead must not see new inputs
+        self._last_load, self._load_time, self._step_hint = (force.copy(), self._force_rate.copy()), current_time, step_size
         return True
 
     # --- FMU state (rollback and serialisation: support.MaglevSlave) ----------------------------
     def _state_arrays(self) -> dict[str, np.ndarray]:
-        return {"q": self._q, "qd": self._qd, "force": self._force, "force_rate": self._force_rate}
+        last_force, last_rate = self._last_load
+        return {
+            "q": self._q,
+            "qd": self._qd,
+            "force": self._force,
+            "force_rate": self._force_rate,
+            "last_force": last_force,
+            "last_force_rate": last_rate,
+            "load_time": np.array([self._load_time]),
+        }
 
     def _restore_arrays(self, arrays: dict[str, np.ndarray]) -> None:
         # The setup (and its geometry cache, which is keyed by time and start time, so it stays
@@ -177,6 +221,7 @@ class MaglevGuideway(support.MaglevSlave):
             self._setup = None
         self._q, self._qd = arrays["q"], arrays["qd"]
         self._force, self._force_rate = arrays["force"], arrays["force_rate"]
+        self._last_load, self._load_time = (arrays["last_force"], arrays["last_force_rate"]), float(arrays["load_time"][0])
 
     # --- interface metadata used by fmus/build.py -------------------------------------------
     def output_dependencies(self) -> dict[str, list[str]]:
@@ -196,6 +241,7 @@ class GuidewaySetup:
         self.max_substep_s = float(par["max_substep"])
         self.magnet_rel_m = np.array([par[f"x_magnet_rel[{i + 1}]"] for i in range(N_LOADS)], dtype=float)
         self.sensor_rel_m = np.array([par[f"x_sensor_rel[{i + 1}]"] for i in range(N_POINTS)], dtype=float)
+        self.ahead_m = self.speed_m_s * model.SUPPORT_AHEAD_S  # output points this close before a support are beyond it
         self.cache = GeometryCache(self)
 
     def car_position(self, elapsed_s: float) -> float:
@@ -204,6 +250,7 @@ class GuidewaySetup:
 
 
 GEOMETRY_BLOCK = 500  # steps whose time-only geometry the FMU computes at once
+TIME_TOL_S = 1e-12  # a time this close to a block time is that time (they differ in rounding only)
 
 
 class GeometryCache:
@@ -214,9 +261,11 @@ class GeometryCache:
     is such a multiple, else the running sum ``t + h + h ...``) and computes, vectorised, the
     :class:`model.StepGeometryBlock` of those steps and the :func:`model.point_geometry` of
     the 24 points at their end times (where the outputs are read). Entries are looked up by
-    exact time, step size, sub-step count and start time, and are the numbers the uncached
-    path computes for that time (tests compare both), so a miss only costs time: the step
-    is computed by itself. Derived data, not state: it is not part of an FMU state, and
+    step size, sub-step count, start time and time, the time exact or within TIME_TOL of a
+    block time (``t + h`` and ``(k + 1) h`` differ in the last bit, and the lookahead of the
+    rate outputs steps on from the FMU's own time), and are the numbers the uncached path
+    computes for that time (to rounding: tests compare both), so a miss only costs time:
+    the step is computed by itself. Derived data, not state: it is not part of an FMU state, and
     what it holds does not depend on which steps ran before. A block whose prediction failed
     (another step size, a restart elsewhere) makes the next one smaller (down to one step);
     one that was used to its end makes the next one larger again.
@@ -229,22 +278,24 @@ class GeometryCache:
         self._key: tuple[float, int, float] | None = None  # (step size, sub-steps, start time)
         self._steps: dict[float, int] = {}
         self._outputs: dict[float, int] = {}
+        self._times = self._ends = np.zeros(0)  # the block's step times and output (end) times
         self._next: float | None = None  # the time right after the block
         self._step_block: model.StepGeometryBlock | None = None
         self._out_block: model.PointGeometry | None = None
 
     def clear(self) -> None:
         self._key, self._steps, self._outputs, self._next = None, {}, {}, None
+        self._times = self._ends = np.zeros(0)
 
     def step(self, t: float, h: float, n: int, t0: float) -> model.StepGeometry | None:
         """The geometry of ``advance`` for the step from ``t`` (None: compute it directly)."""
         s = self.setup
         if not (self.enabled and s.params.modes_active):
             return None
-        k = self._steps.get(t) if self._key == (h, n, t0) else None
+        k = self._find(self._steps, t, self._times) if self._key == (h, n, t0) else None
         if k is None:
             if self._key is not None:  # the first block is a full one
-                continued = self._key == (h, n, t0) and t == self._next
+                continued = self._key == (h, n, t0) and self._next is not None and abs(t - self._next) <= TIME_TOL_S
                 self.size = min(GEOMETRY_BLOCK, 2 * self.size) if continued else 1
             self._build(t, h, n, t0)
             k = 0
@@ -252,11 +303,20 @@ class GeometryCache:
 
     def output(self, t: float, t0: float) -> model.PointGeometry | None:
         """The geometry of the outputs at time ``t`` (None: compute it directly)."""
-        k = self._outputs.get(t) if self._key is not None and self._key[2] == t0 else None
+        k = self._find(self._outputs, t, self._ends) if self._key is not None and self._key[2] == t0 else None
         if k is None or self._out_block is None:
             return None
         g = self._out_block
         return model.PointGeometry(int(g.lo[k]), g.phi[k], g.dphi[k], g.zr[k], g.dzr[k])  # type: ignore[index]
+
+    def _find(self, table: dict[float, int], t: float, times: np.ndarray) -> int | None:
+        """The block index of time ``t`` in ``table``: exact, or the block time within TIME_TOL."""
+        k = table.get(t)
+        if k is None and len(times) and self._key is not None:
+            i = round((t - float(times[0])) / self._key[0])
+            if 0 <= i < len(times) and abs(float(times[i]) - t) <= TIME_TOL_S:
+                k = table.get(float(times[i]))
+        return k
 
     def _build(self, t: float, h: float, n: int, t0: float) -> None:
         s, p = self.setup, self.setup.params
@@ -273,10 +333,11 @@ class GeometryCache:
         ext = x.max(axis=-1) - x.min(axis=-1)
         width = model.window_width(float(ext[0]), p)
         widths = np.minimum(p.n_spans, np.floor(ext / p.span_length_m) + 2)
-        self._out_block = model.point_geometry(x, width, width, p, s.irregularity)
+        self._out_block = model.point_geometry(x, width, width, p, s.irregularity, ahead_m=s.ahead_m)
         self._key = (h, n, t0)
         self._steps = {float(v): k for k, v in enumerate(times)}
         self._outputs = {float(v): k for k, v in enumerate(ends) if widths[k] == width}
+        self._times, self._ends = times, ends
 
 
 def build_params(par: dict[str, Any]) -> model.GuidewayParams:
@@ -353,7 +414,7 @@ def guideway_outputs(
     if p.modes_active:  # model.surface on the spans under the points (the same numbers: tests)
         if geometry is None:
             width = model.window_width(float(x.max()) - float(x.min()), p)
-            geometry = model.point_geometry(x, width, width, p, s.irregularity)
+            geometry = model.point_geometry(x, width, width, p, s.irregularity, ahead_m=s.ahead_m)
         lo, phi, dphi, zr, dzr = geometry
         width = phi.shape[-1] // p.modes_active
         shapes = model.ActiveShapes(phi, dphi)

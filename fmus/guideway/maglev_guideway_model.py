@@ -148,6 +148,7 @@ def check_params(p: GuidewayParams) -> list[str]:
 
 
 # --- modal kinematics ---------------------------------------------------------------------
+SUPPORT_AHEAD_S = 2e-9  # [s] at a communication point, a point this close before a support is beyond it
 class ModalPoints(NamedTuple):
     """Where a set of points are on the girder line, and the mode shapes there."""
 
@@ -243,16 +244,21 @@ class ActiveShapes(NamedTuple):
     dphi: np.ndarray  # (..., P, A*N) slopes d phi_n / dx
 
 
-def active_shapes(x: np.ndarray, lo: int | np.ndarray, n_active: int, width: int, p: GuidewayParams) -> ActiveShapes:
+def active_shapes(
+    x: np.ndarray, lo: int | np.ndarray, n_active: int, width: int, p: GuidewayParams, ahead_m: float = 0.0
+) -> ActiveShapes:
     """Dense mode-shape matrices of points ``x`` (..., P) over ``n_active`` spans whose first
     ``width`` are the window starting at ``lo`` (scalar, or one per leading index of x).
 
     Same values as :func:`modal_points` (a point's shapes sit in the columns of its span's
-    modes, zeros elsewhere), so ``phi @ q_active`` is :func:`girder_deflection`.
+    modes, zeros elsewhere), so ``phi @ q_active`` is :func:`girder_deflection`. A point less
+    than ``ahead_m`` [m] before a support counts as on the span beyond it (the shapes are zero
+    there either way; their slopes, the girder's slope at the support, are those of the span
+    the point moves into: see :func:`point_geometry`).
     """
     x = np.asarray(x, dtype=float)
     N = p.modes_active
-    span_f = np.floor(x / p.span_length_m)
+    span_f = np.floor((x + ahead_m) / p.span_length_m)
     on = (span_f >= 0) & (span_f < p.n_spans)
     local = x - span_f * p.span_length_m
     arg = local[..., None] * p.wavenumbers
@@ -291,6 +297,7 @@ def point_geometry(
     p: GuidewayParams,
     irregularity: Irregularity | None = None,
     lo: int | np.ndarray | None = None,
+    ahead_m: float = 0.0,
 ) -> PointGeometry:
     """Everything about points at positions ``x`` (..., P) [m] that depends on where they are
     alone: the window of ``width`` spans (first span ``lo``; by default the window that holds
@@ -300,6 +307,12 @@ def point_geometry(
     Vectorised over the leading axes of ``x``: the monolithic engine
     (``CoupledSystem.geometry``) and the guideway FMU (its ``GeometryCache``) compute it for a
     block of upcoming times at once, since the points move at constant speed.
+
+    ``ahead_m``: a point this close before a support takes the slopes of the span beyond it.
+    The guideway FMU's outputs at a communication point use ``speed * SUPPORT_AHEAD_S``: a
+    point on a support at that instant moves onto the next span, and whether the master's
+    time arithmetic (``k h``, ``t += h``, integer nanoseconds) puts it a rounding error before
+    or after the support must not matter (the rate of the surface there jumps).
     """
     x = np.asarray(x, dtype=float)
     zr = dzr = None
@@ -309,7 +322,7 @@ def point_geometry(
         return PointGeometry(None, None, None, zr, dzr)
     if lo is None:
         lo = window_start(float(x.min()) if x.ndim == 1 else x.min(axis=-1), width, p)
-    shapes = active_shapes(x, lo, n_active, width, p)
+    shapes = active_shapes(x, lo, n_active, width, p, ahead_m)
     return PointGeometry(lo, shapes.phi, shapes.dphi, zr, dzr)
 
 

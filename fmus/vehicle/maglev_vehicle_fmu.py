@@ -19,10 +19,10 @@ from __future__ import annotations
 import math
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
-from pythonfmu import Fmi2Causality, Fmi2Variability, Integer, String
+from pythonfmu import String
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import maglev_vehicle_model as model  # noqa: E402 - must follow the sys.path entry above
@@ -59,9 +59,9 @@ GEOMETRY_PARAMS: dict[str, tuple[str, str]] = {
 }
 
 INPUT_ARRAYS = ("voltage", "voltage_rate", "w_magnet", "wdot_magnet", "w_sensor", "wdot_sensor")
+PREVIEW_INPUTS = ("wdot_magnet_step2", "wdot_sensor_step2")  # the surface's rates over the step after the next
 CORE_INPUTS = frozenset(("w_magnet", "w_sensor"))  # inputs of vehicle_core
-RATE_INPUTS = frozenset(("voltage", "wdot_magnet", "wdot_sensor"))  # further inputs of vehicle_rates
-RATE_OUTPUTS = ("gap_rate", "force_rate")  # the outputs vehicle_rates adds to the core
+RATE_OUTPUTS = ("gap_rate", "force_rate", "acc_rate")  # the secants of the lookahead (vehicle_rates)
 
 
 class MaglevVehicle(support.MaglevSlave):
@@ -80,14 +80,19 @@ class MaglevVehicle(support.MaglevSlave):
         self._par.update(speed=DEFAULT_SPEED_M_S, x_car0=DEFAULT_X_CAR0_M, max_substep=1e-3)
         self._params: model.VehicleParams | None = None
         self._core: dict[str, Any] | None = None  # outputs that depend on the state and w only (cached)
+        self._ahead: Lookahead | None = None  # the next step, integrated ahead (cached; for the rates)
+        self._u_now: model.VehicleInputs | None = None  # the inputs at the current time (cached)
         self._flat: np.ndarray | None = None  # flat outputs of the batched getReal: the core ...
-        self._flat_rates: set[str] = set()  # ... and those of RATE_OUTPUTS written into it
-        self._needs_force_rate: dict[int, bool] = {}  # getReal plan (id) -> does it read force_rate
+        self._flat_rates = False  # ... and whether the RATE_OUTPUTS are written into it
+        self._needs_rates: dict[int, bool] = {}  # getReal plan (id) -> does it read RATE_OUTPUTS
         self._u = model.VehicleInputs()
+        self._u_step = self._u  # the inputs of the last step, at its start
+        self._preview = {key: np.zeros(N_MAG if "magnet" in key else N_CIR) for key in PREVIEW_INPUTS}
         self._y = np.zeros(model.STATE_SIZE)
         self._register_parameters()
         self._register_inputs()
         self._register_outputs()
+        self.load_start_values()
 
     # --- variable registration and the hooks of support.MaglevSlave ---------------------------
     def parameters_changed(self) -> None:
@@ -96,27 +101,25 @@ class MaglevVehicle(support.MaglevSlave):
 
     def inputs_changed(self, keys: set[str] | None = None) -> None:
         # docs/interface.md: w_magnet, w_sensor reach nearly every output (the cached core);
-        # wdot_* and voltage only gap_rate and force_rate; voltage_rate no output.
+        # every input reaches the RATE_OUTPUTS (through the lookahead).
+        self._u_now = None
         if keys is None or not keys.isdisjoint(CORE_INPUTS):
             self._drop_outputs()
-        elif not keys.isdisjoint(RATE_INPUTS):
-            self._out = None
-            if "wdot_sensor" in keys:
-                self._flat_rates.clear()  # gap_rate, and force_rate through the current rate
-            else:
-                self._flat_rates.discard("force_rate")
+        else:
+            self._out = self._ahead = None
+            self._flat_rates = False
 
     def _drop_outputs(self) -> None:
         """Forget every cached output (new state, new w inputs, new parameters)."""
-        self._core = self._out = self._flat = None
-        self._flat_rates.clear()
+        self._core = self._out = self._flat = self._ahead = self._u_now = None
+        self._flat_rates = False
 
     def exit_initialization_mode(self) -> None:
         super().exit_initialization_mode()
         self._drop_outputs()
 
     def _input_array(self, key: str) -> np.ndarray:
-        return getattr(self._u, key)
+        return self._preview[key] if key in self._preview else getattr(self._u, key)
 
     def _register_parameters(self) -> None:
         for name, (_, unit, text) in SCALAR_PARAMS.items():
@@ -128,14 +131,19 @@ class MaglevVehicle(support.MaglevSlave):
         self.add_parameter("speed", "m/s", "constant forward speed V (used for x_magnet, x_sensor)")
         self.add_parameter("x_car0", "m", "track position of the car centre at the start time")
         self.add_parameter("max_substep", "s", "longest RK4 sub-step inside one doStep")
+        self.add_rate_outputs_parameter()
 
     def _register_inputs(self) -> None:
+        # each value input with a rate follows value + rate*(t - t_set) until it is set again
         self.add_input_array("voltage", N_CIR, "V", "voltage deviation applied to circuit")
-        self.add_input_array("voltage_rate", N_CIR, "V/s", "rate of voltage through the step, 0 = hold")
-        self.add_input_array("w_magnet", N_MAG, "m", "guideway surface displacement under magnet, down +")
-        self.add_input_array("wdot_magnet", N_MAG, "m/s", "rate of w_magnet seen by the moving magnet")
-        self.add_input_array("w_sensor", N_CIR, "m", "guideway surface displacement under sensor, down +")
-        self.add_input_array("wdot_sensor", N_CIR, "m/s", "rate of w_sensor seen by the moving sensor")
+        self.add_input_array("voltage_rate", N_CIR, "V/s", "rate of voltage, 0 = held", rate_of="voltage")
+        for point, n in (("magnet", N_MAG), ("sensor", N_CIR)):
+            w = f"w_{point}"
+            self.add_input_array(w, n, "m", f"guideway surface displacement under {point}, down +")
+            text = f"rate of {w} over the next step, seen by the moving {point}"
+            self.add_input_array(f"wdot_{point}", n, "m/s", text, rate_of=w)
+            text = f"rate of {w} over the step after the next (a preview for masters that set inputs after reading outputs)"
+            self.add_input_array(f"wdot_{point}_step2", n, "m/s", text, rate2_of=w)
 
     def _register_outputs(self) -> None:
         arrays = [
@@ -147,6 +155,7 @@ class MaglevVehicle(support.MaglevSlave):
             ("gap", N_CIR, "m", "air gap deviation measured by the sensor"),
             ("gap_rate", N_CIR, "m/s", "time rate of gap"),
             ("acc", N_CIR, "m/s2", "absolute vertical acceleration of the sensor, down +"),
+            ("acc_rate", N_CIR, "m/s3", "time rate of acc (jerk of the sensor)"),
             ("current", N_CIR, "A", "current deviation of the circuit"),
             ("bogie_acc", N_BOG, "m/s2", "heave acceleration of the bogie, down +"),
         ]
@@ -154,14 +163,9 @@ class MaglevVehicle(support.MaglevSlave):
             self.add_output_array(key, n, unit, text)
         self.add_output("carbody_acc", "carbody_acc", None, "m/s2", "car body heave acceleration, down +")
         self.add_output("carbody_pitch_acc", "carbody_pitch_acc", None, "rad/s2", "car body pitch acceleration")
-        contact = Integer(
-            "contact_magnet",
-            causality=Fmi2Causality.output,
-            variability=Fmi2Variability.discrete,
-            description="0, or the number of the first magnet whose total gap z0 + airgap <= 0 (it hit the rail)",
-            getter=lambda: first_contact(self._core_outputs()["airgap"], self.params()),  # only when read
-        )
-        self.add_variable(contact, "")
+        # Real, not Integer: a master that handles only Real variables reads it too
+        text = "0, or the number of the first magnet whose total gap z0 + airgap <= 0 (it hit the rail)"
+        self.add_output("contact_magnet", "contact_magnet", None, "", text)
 
     # --- model evaluation ---------------------------------------------------------------
     def params(self) -> model.VehicleParams:
@@ -175,62 +179,102 @@ class MaglevVehicle(support.MaglevSlave):
         two levels: the core, which only a new state or new ``w`` inputs invalidate, and the
         rates on top of it, which a new ``wdot`` or voltage invalidates)."""
         if self._out is None:
-            self._out = vehicle_rates(self._core_outputs(), self._y, self._u, self.params())
+            core = self._core_outputs()
+            self._out = {**core, **self._rates(core)}
         return self._out
+
+    def _rates(self, core: dict[str, Any]) -> dict[str, np.ndarray]:
+        """The RATE_OUTPUTS: secants of the lookahead, or derivatives (parameter rate_outputs)."""
+        if self.secant_rates():
+            return secant_rates(core, self._lookahead())
+        return derivative_rates(core, self._y, self._inputs_now(), self.params())
+
+    def _lookahead(self) -> Lookahead:
+        """The next step (of the size of the last one) integrated ahead with the inputs as they
+        stand, for the rate outputs; a doStep of that size with unchanged inputs takes it."""
+        if self._ahead is None:
+            h = self._step_hint
+            self._ahead = look_ahead(self._y, self._inputs_now(), self._car_position(self._t + h), h, self._par, self.params())
+        return self._ahead
 
     def _core_outputs(self) -> dict[str, Any]:
         if self._core is None:
-            self._core = vehicle_core(self._y, self._u, self._car_position(self._t), self.params())
+            t, signals = self._t, self._signals  # the core depends on the w signals only
+            current = signals["w_magnet"].time == t and signals["w_sensor"].time == t
+            u = self._u if current else self._inputs_now()
+            self._core = vehicle_core(self._y, u, self._car_position(t), self.params())
         return self._core
+
+    def _inputs_now(self) -> model.VehicleInputs:
+        """The inputs as they stand at the current time (support.MaglevSlave.effective_input):
+        after a doStep and before new inputs are set, the values extrapolated with their rates
+        (cached until an input or the time changes)."""
+        if self._u_now is None:
+            self._u_now = self._u if self.inputs_are_current() else self._extrapolated_inputs()
+        return self._u_now
+
+    def _extrapolated_inputs(self) -> model.VehicleInputs:
+        """``self._u`` with the values (and slopes) of the signals set before now as they stand now."""
+        u = self._u
+        now = {"voltage": u.voltage, "w_magnet": u.w_magnet, "wdot_magnet": u.wdot_magnet}
+        now.update(w_sensor=u.w_sensor, wdot_sensor=u.wdot_sensor)
+        for value, rate in (("voltage", ""), ("w_magnet", "wdot_magnet"), ("w_sensor", "wdot_sensor")):
+            if self._signals[value].time != self._t:
+                now[value] = self.effective_input(value)
+                if rate:
+                    now[rate] = self.effective_rate(value)
+        return model.VehicleInputs(voltage_rate=u.voltage_rate, **now)
 
     def _flat_outputs(self, plan: np.ndarray | None = None) -> np.ndarray:
         """The flat output vector, valid at least at the positions ``plan`` (None: all):
-        the core's part is concatenated once per core, ``gap_rate`` is written into it when
-        missing, ``force_rate`` (the dearest rate) only when the plan reads it."""
+        the core's part is concatenated once per core, the RATE_OUTPUTS (which need the
+        lookahead, the dearest part) are written into it only when the plan reads one."""
         core = self._core_outputs()
         if self._flat is None:
             zeros = {k: np.zeros(self._flat_sizes[k]) for k in RATE_OUTPUTS}
             self._flat = self._concatenate_outputs({**core, **zeros})
-        flat, done = self._flat, self._flat_rates
-        if len(done) < len(RATE_OUTPUTS):
-            p = self.params()
-            gap_rate = vehicle_gap_rate(core, self._u)
-            if "gap_rate" not in done:
-                self._write_flat("gap_rate", gap_rate)
-            if "force_rate" not in done and (plan is None or self._reads_force_rate(plan)):
-                self._write_flat("force_rate", vehicle_force_rate(core, gap_rate, self._y, self._u, p))
-        return flat
+        if not self._flat_rates and (plan is None or self._reads_rates(plan)):
+            for key, values in self._rates(core).items():
+                start = self._flat_offsets[key]
+                self._flat[start : start + self._flat_sizes[key]] = values
+            self._flat_rates = True
+        return self._flat
 
-    def _write_flat(self, key: str, values: np.ndarray) -> None:
-        start = self._flat_offsets[key]
-        self._flat[start : start + self._flat_sizes[key]] = values
-        self._flat_rates.add(key)
-
-    def _reads_force_rate(self, plan: np.ndarray) -> bool:
-        hit = self._needs_force_rate.get(id(plan))
+    def _reads_rates(self, plan: np.ndarray) -> bool:
+        hit = self._needs_rates.get(id(plan))
         if hit is None:
-            start = self._flat_offsets["force_rate"]
-            hit = self._needs_force_rate[id(plan)] = bool(np.any((plan >= start) & (plan < start + N_MAG)))
+            hit = False
+            for key in RATE_OUTPUTS:
+                start = self._flat_offsets[key]
+                hit = hit or bool(np.any((plan >= start) & (plan < start + self._flat_sizes[key])))
+            self._needs_rates[id(plan)] = hit
         return hit
 
     def _car_position(self, t: float) -> float:
         return self._par["x_car0"] + self._par["speed"] * (t - self._t0)
 
     def _parameter_problems(self) -> list[str]:
-        return parameter_problems(self._par)
+        return parameter_problems(self._par) + self.rate_outputs_problems()
 
     # --- FMI functions ----------------------------------------------------------------------
     def do_step(self, current_time: float, step_size: float) -> bool:
         p = self.params()
-        n = support.substeps(step_size, self._par["max_substep"])
-        y = model.advance(self._y, self._u, step_size, p, n)
+        ahead = self._ahead
+        self._u_step = self._inputs_now()
+        if ahead is not None and ahead.step_s == step_size and current_time == self._t:
+            y = ahead.y  # the lookahead of the rate outputs was this very step
+        else:
+            y = model.advance(self._y, self._u_step, step_size, p, support.substeps(step_size, self._par["max_substep"]))
+        self._step_hint = step_size
         if not np.all(np.isfinite(y)):
             self.log_error(f"t = {current_time + step_size:.6f} s: vehicle state became non-finite; step rejected")
             return False
         self._y, self._t = y, current_time + step_size
         self._drop_outputs()
-        # only the magnet gaps are needed here (the inputs usually change before any read)
-        hit = first_contact(p.fast.magnet_gap(y, self._u.w_magnet), p)
+        # only the magnet gaps are needed here (the inputs usually change before any read),
+        # on the surface as it stood at the end of the step (the line the step followed)
+        u = self._u_step
+        hit = first_contact(p.fast.magnet_gap(y, u.w_magnet + u.wdot_magnet * step_size), p)
         if hit:
             j = (hit - 1) // 4 + 1
             self.log_error(
@@ -242,10 +286,11 @@ class MaglevVehicle(support.MaglevSlave):
 
     # --- FMU state (rollback and serialisation: support.MaglevSlave) ----------------------------
     def _state_arrays(self) -> dict[str, np.ndarray]:
-        return {"y": self._y, **{k: getattr(self._u, k) for k in INPUT_ARRAYS}}
+        return {"y": self._y, **{k: getattr(self._u, k) for k in INPUT_ARRAYS}, **self._preview}
 
     def _restore_arrays(self, arrays: dict[str, np.ndarray]) -> None:
         self._y = arrays.pop("y")
+        self._preview = {key: arrays.pop(key) for key in PREVIEW_INPUTS}
         self._u = model.VehicleInputs(**arrays)
         self._drop_outputs()
 
@@ -282,8 +327,10 @@ def parameter_problems(par: dict[str, Any]) -> list[str]:
 
 
 def vehicle_outputs(y: np.ndarray, u: model.VehicleInputs, x_car_m: float, p: model.VehicleParams) -> dict[str, np.ndarray]:
-    """Every FMU output from state ``y``, inputs ``u`` and car-centre position [m]."""
-    return vehicle_rates(vehicle_core(y, u, x_car_m, p), y, u, p)
+    """Every FMU output from state ``y``, inputs ``u`` and car-centre position [m], with
+    ``rate_outputs = "derivative"``."""
+    core = vehicle_core(y, u, x_car_m, p)
+    return {**core, **derivative_rates(core, y, u, p)}
 
 
 NO_SURFACE_RATE = np.zeros(N_CIR)
@@ -315,59 +362,96 @@ def vehicle_core(y: np.ndarray, u: model.VehicleInputs, x_car_m: float, p: model
         "carbody_pitch_acc": np.float64(r.qdd[1]),
         "_sensor_rate": r.sensor_gap_rate,
         "_magnet_rate": m.magnet @ qd,
+        "_qdd": r.qdd,
+        # almost always 0: the full search only when some gap is near the rail
+        "contact_magnet": np.float64(0.0 if r.magnet_gap.min() > -0.5 * p.nominal_gap_m else first_contact(r.magnet_gap, p)),
     }
 
 
-def vehicle_rates(core: dict[str, Any], y: np.ndarray, u: model.VehicleInputs, p: model.VehicleParams) -> dict[str, Any]:
-    """Every output: the core plus ``gap_rate`` and ``force_rate``, which also depend on
-    ``wdot_magnet``, ``wdot_sensor`` and ``voltage``."""
-    gap_rate = vehicle_gap_rate(core, u)
-    out = dict(core)
-    out.update(gap_rate=gap_rate, force_rate=vehicle_force_rate(core, gap_rate, y, u, p))
-    return out
+class Lookahead(NamedTuple):
+    """The vehicle's next step integrated ahead (see :func:`look_ahead`)."""
+
+    step_s: float
+    y: np.ndarray  # the state at its end
+    core: dict[str, Any]  # the core outputs there
 
 
-def vehicle_gap_rate(core: dict[str, Any], u: model.VehicleInputs) -> np.ndarray:
-    """``gap_rate``: the ``sensor_gap_rate`` of ``model.respond``, bit for bit."""
-    return core["_sensor_rate"] - u.wdot_sensor
+def look_ahead(
+    y: np.ndarray, u: model.VehicleInputs, x_car_end_m: float, step_s: float, par: dict[str, Any], p: model.VehicleParams
+) -> Lookahead:
+    """The step of ``step_s`` [s] ahead with the inputs ``u`` as signals (value + rate * tau), as
+    ``doStep`` will take it if nothing changes: the state at its end and the core outputs
+    there, on the inputs as they will stand (``x_car_end_m``: the car centre then)."""
+    y1 = model.advance(y, u, step_s, p, support.substeps(step_s, par["max_substep"]))
+    u1 = model.VehicleInputs(
+        voltage=u.voltage + u.voltage_rate * step_s,
+        voltage_rate=u.voltage_rate,
+        w_magnet=u.w_magnet + u.wdot_magnet * step_s,
+        wdot_magnet=u.wdot_magnet,
+        w_sensor=u.w_sensor + u.wdot_sensor * step_s,
+        wdot_sensor=u.wdot_sensor,
+    )
+    return Lookahead(step_s, y1, vehicle_core(y1, u1, x_car_end_m, p))
 
 
-def vehicle_force_rate(
-    core: dict[str, Any], gap_rate: np.ndarray, y: np.ndarray, u: model.VehicleInputs, p: model.VehicleParams
-) -> np.ndarray:
-    """``force_rate`` (the chain rule of the magnet force, with the current rate)."""
-    di = model.split_state(y)[2]
-    didt = p.fast.current_rate(di, core["gap"], gap_rate, u.voltage)
-    airgap_rate = core["_magnet_rate"] - u.wdot_magnet
-    return model.force_rate_kernel(di, didt, core["airgap"], airgap_rate, p.fast.kernel)  # = model.magnet_force_rate
+def secant_rates(core: dict[str, Any], ahead: Lookahead) -> dict[str, np.ndarray]:
+    """The RATE_OUTPUTS: the secants of ``gap``, ``force`` and ``acc`` over the step ahead.
+
+    What a receiver needs to extrapolate a signal over the next communication step is its
+    path through that step, not its slope now: a magnet crossing a support within the step
+    changes the surface slope there, and a generic master reads these outputs before any new
+    input arrives. The secant of the vehicle's own lookahead carries both."""
+    h = ahead.step_s
+    pairs = (("gap_rate", "gap"), ("force_rate", "force"), ("acc_rate", "acc"))
+    return {key: (ahead.core[name] - core[name]) / h for key, name in pairs}
+
+
+def derivative_rates(
+    core: dict[str, Any], y: np.ndarray, u: model.VehicleInputs, p: model.VehicleParams
+) -> dict[str, np.ndarray]:
+    """The RATE_OUTPUTS as time derivatives now (``model.rates_now_kernel``): the gap rate, the
+    chain rule of the magnet force with the current rate at the present voltage, and the
+    sensors' jerk."""
+    gap_rate, force_rate, acc_rate = model.rates_now_kernel(
+        y,
+        core["_qdd"],
+        core["airgap"],
+        core["gap"],
+        core["_sensor_rate"],
+        core["_magnet_rate"],
+        u.wdot_magnet,
+        u.wdot_sensor,
+        u.voltage,
+        p.fast.kernel,
+    )
+    return {"gap_rate": gap_rate, "force_rate": force_rate, "acc_rate": acc_rate}
 
 
 def vehicle_dependencies(p: model.VehicleParams) -> dict[str, list[str]]:
     """Direct input dependencies of every output, read off the model's matrices.
 
     Accelerations depend on the magnet forces through ``M^-1 G^T``: a sensor or bogie
-    feels only the magnets of its own bogie, the car body none (it hangs on springs).
+    feels only the magnets of its own bogie, the car body none (it hangs on springs). The
+    RATE_OUTPUTS are secants of the lookahead, which integrates the whole vehicle with
+    every input signal: they depend on every input.
     """
     m = p.matrices
     magnet_dofs = m.magnet != 0  # (16, 10)
     acc_magnets = (np.abs(m.sensor) @ magnet_dofs.T) != 0  # (8, 16)
+    sizes = {name: N_MAG if "magnet" in name else N_CIR for name in INPUT_ARRAYS + PREVIEW_INPUTS}
+    every_input = [f"{name}[{i + 1}]" for name, n in sizes.items() for i in range(n)]
     deps: dict[str, list[str]] = {}
     for k in range(N_MAG):
-        c = int(m.magnet_circuit[k])
         own = [f"w_magnet[{k + 1}]"]
         deps[f"force[{k + 1}]"] = own
         deps[f"airgap[{k + 1}]"] = own
         deps[f"x_magnet[{k + 1}]"] = []
-        deps[f"force_rate[{k + 1}]"] = own + [
-            f"wdot_magnet[{k + 1}]",
-            f"voltage[{c + 1}]",
-            f"w_sensor[{c + 1}]",
-            f"wdot_sensor[{c + 1}]",
-        ]
+        deps[f"force_rate[{k + 1}]"] = every_input
     for c in range(N_CIR):
+        deps[f"acc_rate[{c + 1}]"] = every_input
+        deps[f"gap_rate[{c + 1}]"] = every_input
         deps[f"x_sensor[{c + 1}]"] = []
         deps[f"gap[{c + 1}]"] = [f"w_sensor[{c + 1}]"]
-        deps[f"gap_rate[{c + 1}]"] = [f"wdot_sensor[{c + 1}]"]
         deps[f"acc[{c + 1}]"] = [f"w_magnet[{k + 1}]" for k in np.flatnonzero(acc_magnets[c])]
         deps[f"current[{c + 1}]"] = []
     for j in range(N_BOG):

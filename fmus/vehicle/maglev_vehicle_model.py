@@ -430,6 +430,52 @@ def advance_kernel(
     return y
 
 
+def acceleration_rate(y: np.ndarray, qdd: np.ndarray, force_rate: np.ndarray, p: VehicleParams) -> np.ndarray:
+    """Time rate of the generalised accelerations ``qddd`` (10,), from the state, ``qdd`` of
+    :func:`respond` and the magnet force rates [N/s] (:func:`magnet_force_rate`): the time
+    derivative of ``M qdd = -S^T (k_s S q + c_s S qd) - G^T (F - F_m0)``. The sensors'
+    acceleration rate (jerk) is ``H qddd``."""
+    m = p.matrices
+    qd = split_state(y)[1]
+    return (-(m.stiffness @ qd) - (m.damping @ qdd) - m.magnet.T @ force_rate) / m.mass
+
+
+@jit
+def acceleration_rate_kernel(y: np.ndarray, qdd: np.ndarray, force_rate: np.ndarray, k: tuple) -> np.ndarray:
+    """:func:`acceleration_rate` as ``(18,) = [qddd, H qddd]``, from ``qdd`` (10,): the same
+    affine map as the accelerations of :func:`response_kernel`, applied to ``[qdot, qdd]``
+    and the force rates. ``k``: the :class:`VehicleKernel` constants."""
+    _gap_map, acc_state, acc_force, _circuit, _f0, _i0, _z0, _L0, _R, _ki, _kz, _nonlinear = k
+    rates = np.empty(2 * N_DOF)
+    rates[:N_DOF] = y[N_DOF : 2 * N_DOF]
+    rates[N_DOF:] = qdd
+    return acc_state @ rates - acc_force @ force_rate
+
+
+@jit
+def rates_now_kernel(
+    y: np.ndarray,
+    qdd: np.ndarray,
+    magnet_gap: np.ndarray,
+    sensor_gap: np.ndarray,
+    sensor_gap_rate_state: np.ndarray,
+    magnet_gap_rate_state: np.ndarray,
+    wdot_magnet: np.ndarray,
+    wdot_sensor: np.ndarray,
+    dv: np.ndarray,
+    k: tuple,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(sensor gap rate, magnet force rate, sensor jerk)`` now, in one compiled call: the
+    gap rates ``H qdot - wdot_sensor`` and ``G qdot - wdot_magnet`` (the ``*_state`` arguments
+    are ``H qdot`` and ``G qdot``), :func:`current_rate_kernel` at the voltages ``dv``,
+    :func:`force_rate_kernel` and :func:`acceleration_rate_kernel`."""
+    di = y[2 * N_DOF :]
+    gap_rate = sensor_gap_rate_state - wdot_sensor
+    didt = current_rate_kernel(di, sensor_gap, gap_rate, dv, k)
+    force_rate = force_rate_kernel(di, didt, magnet_gap, magnet_gap_rate_state - wdot_magnet, k)
+    return gap_rate, force_rate, acceleration_rate_kernel(y, qdd, force_rate, k)[N_DOF:]
+
+
 class FastVehicle:
     """:func:`respond`, :func:`current_rate` and :func:`derivatives` with the constant
     matrices combined once (:class:`VehicleKernel`, kept as the plain tuple ``kernel``), for the engines' inner loops.
