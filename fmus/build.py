@@ -18,6 +18,13 @@ them is an error. Inside an FMU the support module therefore always comes from t
 own ``resources/`` under a name no other FMU uses, so FMUs built from different versions
 of it never share a module; in the source tree the same lines import the package module.
 
+The linux64 binary of each FMU is our loader (``fmus/loader/maglev_fmu_loader.c``, compiled
+here with the system C compiler) in front of pythonfmu's binary, which it ships beside it as
+``<modelIdentifier>.pythonfmu.so``; ``resources/maglev_python.txt`` records the Python the FMU
+was built with (:func:`python_record`), which the loader starts in a host that has no Python
+of its own (docs/native.md). Without a C compiler the binary stays pythonfmu's, and
+``maglev build`` prints the environment such a host needs (:func:`host_environment`).
+
 Use ``maglev build [--out DIR]`` or ``python -m fmus.build [--out DIR]``, or from Python
 :func:`ensure_fmus`, which builds (in a subprocess) only when an FMU is missing or older
 than its sources.
@@ -26,12 +33,16 @@ than its sources.
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib
+import json
 import os
 import re
+import shlex
 import shutil
 import subprocess
 import sys
+import sysconfig
 import tempfile
 import zipfile
 from dataclasses import dataclass
@@ -43,6 +54,9 @@ HERE = Path(__file__).resolve().parent
 PROJECT_ROOT = HERE.parent
 BUILD_TIMEOUT_S = 600.0
 SUPPORT = HERE / "maglev_fmu_support.py"  # shipped in every FMU as FmuSpec.support_module
+LOADER = HERE / "loader" / "maglev_fmu_loader.c"  # the linux64 binary of every FMU (docs/native.md)
+LOADER_HEADERS = HERE / "loader" / "fmi2"
+PYTHON_RECORD = "maglev_python.txt"  # in resources/: the Python the FMU was built with, read by the loader
 # the import lines of SUPPORT that stage_source rewrites (indented ones too)
 _SUPPORT_IMPORT = re.compile(r"^(\s*import |\s*from )fmus\.maglev_fmu_support(?= as | import )", re.M)
 _FMUS_IMPORT = re.compile(r"^\s*(?:import|from)\s+fmus\b.*$", re.M)
@@ -64,7 +78,7 @@ class FmuSpec:
 
     @property
     def sources(self) -> list[Path]:
-        return [self.script, self.model, SUPPORT, Path(__file__).resolve(), *(f for f, _ in self.data)]
+        return [self.script, self.model, SUPPORT, Path(__file__).resolve(), LOADER, *(f for f, _ in self.data)]
 
 
 SPECS: dict[str, FmuSpec] = {
@@ -207,16 +221,142 @@ def finish_model_description(xml: bytes, units: dict[str, str], dependencies: di
     return ET.tostring(root, encoding="UTF-8", xml_declaration=True)
 
 
-def _rewrite_model_description(fmu: Path, transform: Any) -> None:
-    """Replace modelDescription.xml inside ``fmu`` by ``transform(old_xml)``."""
+def _rewrite_fmu(fmu: Path, transform: Any, files: dict[str, bytes] | None = None) -> None:
+    """Replace modelDescription.xml inside ``fmu`` by ``transform(old_xml)``, and write ``files``
+    (archive name -> content: replaced where present, added where not)."""
+    files = dict(files or {})
     tmp = fmu.with_suffix(".tmp")
     with zipfile.ZipFile(fmu) as src, zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as dst:
         for item in src.infolist():
-            data = src.read(item.filename)
-            if item.filename == "modelDescription.xml":
-                data = transform(data)
-            dst.writestr(item.filename, data)
+            data = files.pop(item.filename, None)
+            if data is None:
+                data = src.read(item.filename)
+                if item.filename == "modelDescription.xml":
+                    data = transform(data)
+            dst.writestr(item, data)
+        for name, data in files.items():
+            info = zipfile.ZipInfo(name, date_time=src.infolist()[0].date_time)
+            info.external_attr = 0o755 << 16 if name.endswith(".so") else 0o644 << 16
+            dst.writestr(info, data, zipfile.ZIP_DEFLATED)
     os.replace(tmp, fmu)
+
+
+# --- the native layer: our loader in front of pythonfmu's linux64 binary ----------------------
+def c_compiler() -> list[str] | None:
+    """The system C compiler: ``$CC`` if set (None if that is not found), else cc, gcc or clang."""
+    if os.environ.get("CC"):
+        cmd = shlex.split(os.environ["CC"])
+        return cmd if cmd and shutil.which(cmd[0]) else None
+    found = next((shutil.which(c) for c in ("cc", "gcc", "clang") if shutil.which(c)), None)
+    return [found] if found else None
+
+
+def _libpython() -> str | None:
+    """The shared libpython of this interpreter, or None (a Python linked statically without one)."""
+    names = [sysconfig.get_config_var(k) for k in ("INSTSONAME", "LDLIBRARY")]
+    folders = [sysconfig.get_config_var(k) for k in ("LIBDIR", "LIBPL")] + [os.path.join(sys.base_prefix, "lib")]
+    multiarch = sysconfig.get_config_var("MULTIARCH")
+    if multiarch and sysconfig.get_config_var("LIBDIR"):
+        folders.append(os.path.join(sysconfig.get_config_var("LIBDIR"), multiarch))
+    for name in filter(None, names):
+        if ".so" not in name:
+            continue
+        for folder in filter(None, folders):
+            path = Path(folder) / name
+            if path.is_file():
+                return str(path.resolve())
+    return None
+
+
+@functools.cache
+def _module_search_path() -> list[str]:
+    """The module search path this interpreter sets up by itself (the stdlib, the venv's or the
+    system's site-packages and what their .pth files add, the user site), without the current
+    folder, PYTHONPATH or a folder this project is imported from: where the FMUs find numpy,
+    scipy and numba."""
+    code = "import json, sys; print(json.dumps(sys.path[1:]))"
+    out = subprocess.run([sys.executable, "-E", "-c", code], capture_output=True, text=True, timeout=60, cwd="/")
+    entries = json.loads(out.stdout) if out.returncode == 0 else [p for p in sys.path if p]
+    keep = []
+    for entry in entries:
+        path = Path(entry)
+        if not path.exists() or (path / "fmus" / "build.py").is_file():  # missing, or this project (an FMU runs without it)
+            continue
+        if entry not in keep:
+            keep.append(entry)
+    return keep
+
+
+def python_record() -> dict[str, str]:
+    """What ``resources/maglev_python.txt`` records of the Python that builds the FMUs: the
+    version, its shared libpython, PYTHONHOME and the module search path."""
+    home = sys.base_prefix if sys.base_prefix == sys.base_exec_prefix else f"{sys.base_prefix}:{sys.base_exec_prefix}"
+    return {
+        "version": ".".join(map(str, sys.version_info[:3])),
+        "executable": sys.executable,
+        "libpython": _libpython() or "",
+        "home": home,
+        "path": os.pathsep.join(_module_search_path()),
+    }
+
+
+def _record_text(record: dict[str, str]) -> bytes:
+    lines = [
+        "# The Python this FMU was built with (fmus/build.py). The linux64 binary (fmus/loader)",
+        "# loads this libpython, with this PYTHONHOME and PYTHONPATH, in a host with no Python of its own.",
+    ]
+    lines += [f"{key}={value}" for key, value in record.items()]
+    return ("\n".join(lines) + "\n").encode()
+
+
+def host_environment() -> dict[str, str]:
+    """The environment a host with no Python inside needs to run pythonfmu's binary alone
+    (the FMUs' binaries when no C compiler was found at build time)."""
+    record = python_record()
+    env = {"PYTHONHOME": record["home"], "PYTHONPATH": record["path"]}
+    if record["libpython"]:
+        env = {"LD_PRELOAD": record["libpython"], **env}
+    return env
+
+
+@functools.cache
+def compile_loader() -> tuple[bytes | None, str]:
+    """The loader compiled for linux64 with the system C compiler: ``(binary, "")``, or
+    ``(None, reason)`` when it cannot be built here (no compiler, no shared libpython, not
+    Linux); the FMUs then keep pythonfmu's binary."""
+    if not sys.platform.startswith("linux"):
+        return None, f"the loader is built on Linux only (this is {sys.platform})"
+    if not _libpython():
+        return None, "this Python has no shared libpython for the loader to load"
+    cc = c_compiler()
+    if cc is None:
+        return None, "no C compiler found (set CC, or install cc/gcc/clang)"
+    with tempfile.TemporaryDirectory(prefix="maglev-loader-") as tmp:
+        out = Path(tmp) / "loader.so"
+        cmd = [*cc, "-shared", "-fPIC", "-O2", "-fvisibility=hidden", f"-I{LOADER_HEADERS}", "-o", str(out), str(LOADER)]
+        cmd += ["-ldl", "-lpthread", "-Wl,-z,nodelete"]
+        try:
+            proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+        except (OSError, subprocess.TimeoutExpired) as exc:
+            return None, f"compiling the loader failed: {exc}"
+        if proc.returncode != 0:
+            return None, f"compiling the loader failed ({shlex.join(cmd)}):\n{proc.stderr.strip()}"
+        return out.read_bytes(), ""
+
+
+def native_files(fmu: Path) -> dict[str, bytes]:
+    """The files that put our loader in front of pythonfmu's linux64 binary in ``fmu`` (empty
+    when the loader cannot be built here), and the record of the build Python."""
+    files = {f"resources/{PYTHON_RECORD}": _record_text(python_record())}
+    loader, _ = compile_loader()
+    if loader is None:
+        return files
+    with zipfile.ZipFile(fmu) as z:
+        ident = ET.fromstring(z.read("modelDescription.xml")).find("CoSimulation").get("modelIdentifier")
+        real = z.read(f"binaries/linux64/{ident}.so")
+    files[f"binaries/linux64/{ident}.so"] = loader
+    files[f"binaries/linux64/{ident}.pythonfmu.so"] = real
+    return files
 
 
 # --- building ---------------------------------------------------------------------------------
@@ -265,9 +405,17 @@ def build_fmu(key: str, out_dir: Path) -> Path:
     out_dir.mkdir(parents=True, exist_ok=True)
     target = out_dir / f"{spec.name}.fmu"
     saved_path, loaded = list(sys.path), set(sys.modules)
+    saved_jit = os.environ.get("MAGLEV_JIT")
+    # the build imports the staged modules (to read the interface): no kernels compiled into
+    # numba's cache from a temporary staging folder
+    os.environ["MAGLEV_JIT"] = "0"
     try:
         _build_into(spec, target)
     finally:
+        if saved_jit is None:
+            os.environ.pop("MAGLEV_JIT", None)
+        else:
+            os.environ["MAGLEV_JIT"] = saved_jit
         # pythonfmu imports the script (and so the model and the support module) as top-level
         # modules from the staging folder: forget them, so that FMUs loaded later in this
         # process import their own copies from their resources (pythonfmu issue 228).
@@ -299,7 +447,7 @@ def _build_into(spec: FmuSpec, target: Path) -> None:
             canSerializeFMUstate=True,
         )
         units, deps = _interface_of(spec, staging)
-        _rewrite_model_description(built, lambda xml: finish_model_description(xml, units, deps))
+        _rewrite_fmu(built, lambda xml: finish_model_description(xml, units, deps), native_files(built))
         partial = target.with_name(f".{target.name}.{os.getpid()}.part")
         shutil.copy2(built, partial)
         os.replace(partial, target)
@@ -348,9 +496,27 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--only", nargs="+", choices=list(SPECS), help="build only these FMUs")
 
 
+def native_note() -> str | None:
+    """What to tell the user when the FMUs' linux64 binaries could not get our loader: why,
+    and the exact environment a host without Python then needs. None when they have it."""
+    loader, reason = compile_loader()
+    if loader is not None:
+        return None
+    env = " ".join(f"{k}={shlex.quote(v)}" for k, v in host_environment().items())
+    return (
+        f"note: the FMUs' linux64 binaries are pythonfmu's alone: {reason}.\n"
+        "  Python hosts (fmpy, libcosimpy, maglev) run them as they are; a host with no Python inside\n"
+        f"  (a C or C++ tool) must be started with:\n  {env}\n"
+        "  (docs/native.md)"
+    )
+
+
 def cmd_build(args: argparse.Namespace) -> int:
     """Build, then validate with fmpy; exit 1 if any FMU has a validation problem."""
     paths = build_all(Path(args.out) if args.out else None, args.only)
+    note = native_note()
+    if note:
+        print(note, file=sys.stderr)
     status = 0
     for key, problems in validate(paths).items():
         print(f"{key:10s} {paths[key]}  {'valid' if not problems else 'INVALID'}")
@@ -373,6 +539,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     for key, path in build_all(Path(args.out) if args.out else None, args.only).items():
         print(f"{key}: {path}")
+    note = native_note()
+    if note:
+        print(note, file=sys.stderr)
     return 0
 
 
