@@ -4,16 +4,27 @@
 checks its variables, sets parameters, and makes the per-step calls (``getReal``,
 ``setReal``, ``doStep``) straight to the library's typed functions. :class:`CosimError`
 (a configuration problem: exit 2) and :class:`FmuFailure` (an FMU that failed during the
-run) are the errors of the co-simulation layer.
+run) are the errors of the co-simulation layer; both end with what the FMU logged last.
+
+pythonfmu's binaries have defects that a host must work around (docs/pythonfmu_defects.md);
+our own FMUs carry a loader that does it for any host (docs/native.md), and for other
+pythonfmu FMUs :class:`FmuUnit` does it here: it asks them for every log message (pythonfmu
+drops even the text of an exception otherwise), gives back the reference their instantiation
+drops, frees the FMU states it takes, and calls each library's ``finalizePythonInterpreter``
+at exit (:func:`_finalize_pythonfmu_libraries`).
 """
 
 from __future__ import annotations
 
+import atexit
+import ctypes
 import hashlib
 import os
 import re
 import shutil
+import sys
 import tempfile
+from collections import deque
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -34,7 +45,41 @@ class FmuFailure(RuntimeError):
 
 
 _FMI_WARNING, _FMI_DISCARD = 1, 2  # fmi2Status: OK, warning, discard, error, fatal, pending
+_STATUS = ("ok", "warning", "discard", "error", "fatal", "pending")
+LOG_KEPT = 20  # the last messages (warning and worse) each unit keeps for its error messages
 UNPACKED_DIR = ".unpacked"  # beside the FMUs: one folder per FMU file content
+
+# Plain pythonfmu binaries loaded in this process (handle -> our own ctypes handle on it).
+_PYTHONFMU_LIBRARIES: dict[int, ctypes.CDLL] = {}
+
+
+def _finalize_pythonfmu_libraries() -> None:
+    """At exit (atexit, so before the C++ static destructors): call ``finalizePythonInterpreter()``
+    of every plain pythonfmu library loaded. pythonfmu releases its interpreter helper in a
+    static destructor and then again from its ELF destructor, writing into freed heap at every
+    process exit that did not dlclose the library (docs/pythonfmu_defects.md); we keep the
+    libraries loaded (see :meth:`FmuUnit.free`). Released here first, both find nothing to do.
+    In a Python host it only joins a thread that has long ended: no FMU code runs."""
+    for dll in _PYTHONFMU_LIBRARIES.values():
+        try:
+            dll.finalizePythonInterpreter()
+        except Exception:  # noqa: BLE001 - best effort at exit
+            pass
+
+
+def _adopt_if_plain_pythonfmu(dll: ctypes.CDLL) -> bool:
+    """True if ``dll`` is pythonfmu's binary itself (it exports ``finalizePythonInterpreter``;
+    our loader does not, and does this work itself). Such a library is kept loaded with a
+    handle of our own and finalised at exit."""
+    try:
+        dll.finalizePythonInterpreter  # noqa: B018 - the lookup is the test
+    except AttributeError:
+        return False
+    if dll._handle not in _PYTHONFMU_LIBRARIES:
+        if not _PYTHONFMU_LIBRARIES:
+            atexit.register(_finalize_pythonfmu_libraries)
+        _PYTHONFMU_LIBRARIES[dll._handle] = ctypes.CDLL(dll._name)
+    return True
 
 
 def unpack_fmu(path: Path) -> str:
@@ -104,6 +149,9 @@ class FmuUnit:
         # a setReal of the same list with the same values (bit for bit) is then skipped
         self._sent: set[tuple[int, ...]] = set()
         self._overlaps: dict[tuple[tuple[int, ...], tuple[int, ...]], bool] = {}
+        self.messages: deque[str] = deque(maxlen=LOG_KEPT)  # what the FMU logged last (warning and worse)
+        self._state: Any = None  # the rollback state taken last (get_state), freed when replaced
+        self._callbacks: Any = None  # the FMI callbacks (kept alive as long as the instance)
 
     # interface checks ------------------------------------------------------------------
     def require(self, var: str, causality: str, what: str) -> Any:
@@ -140,7 +188,17 @@ class FmuUnit:
         self.slave = FMU2Slave(
             guid=self.md.guid, unzipDirectory=self.unzipdir, modelIdentifier=cs.modelIdentifier, instanceName=self.name
         )
-        self.call("instantiate", loggingOn=False, callbacks=None)
+        plain_pythonfmu = _adopt_if_plain_pythonfmu(self.slave.dll)
+        try:
+            # pythonfmu's binary passes on no message, not even an exception's text, unless
+            # asked for debug logging; our loader and other FMUs log errors without it
+            self.slave.instantiate(visible=False, callbacks=self._make_callbacks(), loggingOn=plain_pythonfmu)
+        except Exception:  # noqa: BLE001 - fmpy raises a bare Exception when fmi2Instantiate returns NULL
+            self.failed = True
+            raise CosimError(self._with_log(f"{self.name} ({self.path.name}): fmi2Instantiate failed")) from None
+        finally:
+            if plain_pythonfmu:
+                self._restore_module_dict_reference()
         self.call("setupExperiment", startTime=t0)
         self.call("enterInitializationMode")
         for key, value in self.parameters.items():
@@ -155,6 +213,57 @@ class FmuUnit:
         self._get_real, self._set_real, self._step = dll.fmi2GetReal, dll.fmi2SetReal, dll.fmi2DoStep
         self.running = True
 
+    # logging ---------------------------------------------------------------------------------
+    def _make_callbacks(self) -> Any:
+        """FMI callbacks whose logger keeps the unit's messages of status warning and worse."""
+        from fmpy import calloc, free
+        from fmpy.fmi2 import (
+            fmi2CallbackAllocateMemoryTYPE,
+            fmi2CallbackFreeMemoryTYPE,
+            fmi2CallbackFunctions,
+            fmi2CallbackLoggerTYPE,
+        )
+
+        callbacks = fmi2CallbackFunctions()
+        callbacks.logger = fmi2CallbackLoggerTYPE(self._log)
+        callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+        callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+        try:  # fmpy's proxy formats printf-style messages before they reach _log
+            from fmpy.logging import addLoggerProxy
+
+            addLoggerProxy(ctypes.byref(callbacks))
+        except Exception:  # noqa: BLE001 - without it the messages arrive unformatted
+            pass
+        self._callbacks = callbacks
+        return callbacks
+
+    def _log(self, env: Any, instance: bytes | None, status: int, category: bytes | None, message: bytes | None) -> None:
+        if status < _FMI_WARNING or status > len(_STATUS) - 1:
+            return
+        text = (message or b"").decode("utf-8", "replace").strip()
+        self.messages.append(f"[{_STATUS[status]}] {text}")
+
+    def _with_log(self, message: str) -> str:
+        """``message`` and, indented below it, what the FMU logged last (with the unit's name)."""
+        if not self.messages:
+            return message
+        lines = [message, f"  {self.name} logged:"]
+        for entry in self.messages:
+            lines += ["    " + line for line in entry.splitlines()]
+        return "\n".join(lines)
+
+    def _restore_module_dict_reference(self) -> None:
+        """pythonfmu's ``findClass`` releases the borrowed ``__dict__`` of the FMU's module once
+        per instantiation that imported it (docs/pythonfmu_defects.md): give it back, so that
+        the count never reaches zero while the module lives."""
+        try:
+            name = (Path(self.unzipdir) / "resources" / "slavemodule.txt").read_text().strip()
+        except OSError:
+            return
+        module = sys.modules.get(name)
+        if module is not None:
+            ctypes.pythonapi.Py_IncRef(ctypes.py_object(module.__dict__))
+
     def call(self, method: str, *args: Any, **kwargs: Any) -> Any:
         """Call an FMI function; a failure during set-up is a configuration error, later a
         run-time failure of the FMU."""
@@ -167,7 +276,7 @@ class FmuUnit:
             return getattr(self.slave, method)(*args, **kwargs)
         except self._fmi_error as exc:
             self.failed = True
-            message = f"{self.name} ({self.path.name}): {method} failed: {exc}"
+            message = self._with_log(f"{self.name} ({self.path.name}): {method} failed: {exc}")
             raise (FmuFailure(message) if self.running else CosimError(message)) from None
 
     def set_value(self, name: str, value: Any) -> None:
@@ -250,7 +359,7 @@ class FmuUnit:
     def _fail(self, method: str, status: int) -> None:
         """Raise the FmuFailure of an FMI call that returned ``status`` (> warning)."""
         self.failed = True
-        raise FmuFailure(f"{self.name} ({self.path.name}): {method} failed: {self._fmi_error(method, status)}")
+        raise FmuFailure(self._with_log(f"{self.name} ({self.path.name}): {method} failed: {self._fmi_error(method, status)}"))
 
     def _covered(self, pending: list[int], refs: list[int]) -> bool:
         key = (tuple(pending), tuple(refs))
@@ -275,14 +384,28 @@ class FmuUnit:
         if status > _FMI_WARNING:
             self.failed = True
             error = self._fmi_error("fmi2DoStep", status)
-            raise FmuFailure(f"{self.name} ({self.path.name}): doStep at t = {t:.6f} s failed: {error}")
+            raise FmuFailure(self._with_log(f"{self.name} ({self.path.name}): doStep at t = {t:.6f} s failed: {error}"))
         return True
 
     def get_state(self) -> Any:
-        return self.call("getFMUstate")
+        """The FMU state now, for a rollback. A unit holds one such state: taking a new one
+        frees the one before (``fmi2FreeFMUstate``), as FMI's ``fmi2GetFMUstate`` overwrites
+        the state passed in (which pythonfmu does not: without this every state leaked)."""
+        state = self.call("getFMUstate")
+        self._free_state()
+        self._state = state
+        return state
 
     def set_state(self, state: Any) -> None:
         self.call("setFMUstate", state)
+
+    def _free_state(self) -> None:
+        state, self._state = self._state, None
+        if state is not None and not self.failed:
+            try:
+                self.slave.fmi2FreeFMUstate(self.slave.component, ctypes.byref(state))
+            except self._fmi_error:
+                pass  # a state the FMU cannot free is left to it
 
     def free(self) -> None:
         """Terminate and free the instance, but keep its shared library loaded.
@@ -295,8 +418,10 @@ class FmuUnit:
         if self.slave is None:
             return
         # FMI 2.0: after an error or fatal status no further call is allowed; pythonfmu's
-        # freeInstance on such an instance corrupts the interpreter's heap. Leak it instead.
-        if not self.failed:
+        # freeInstance on such an instance releases its Python objects a second time. And an
+        # instantiation that failed left no instance: pythonfmu's calls on NULL crash. Leave both.
+        if not self.failed and getattr(self.slave, "component", None):
+            self._free_state()
             for call in (self.slave.terminate, lambda: self.slave.fmi2FreeInstance(self.slave.component)):
                 try:
                     call()
