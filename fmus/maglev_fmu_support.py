@@ -29,14 +29,25 @@ when called); nothing from the rest of the project.
 
 from __future__ import annotations
 
+import functools
+import gc
 import hashlib
+import importlib
+import importlib.util
 import json
 import math
 import os
+import re
+import shutil
+import sys
+import tempfile
+import time
+import weakref
 from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
+from types import ModuleType
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -49,7 +60,21 @@ from pythonfmu.enums import Fmi2Status
 # are compiled (a small-array numpy call costs ~1 us of overhead, the compiled kernel a fraction
 # of it); without it, or with MAGLEV_JIT=0, the very same function runs as plain numpy. So an
 # FMU still runs where only numpy and scipy are installed, and there is one source either way.
+#
+# Where the compiled code is cached (all under cache_root(), ~/.cache/maglev-numba/):
+# - kernels of the source tree: <digest of the sources>/ (numba checks only the calling
+#   function's own file for changes, and kernels call kernels: one folder per version of all);
+# - kernels of an FMU: numba keys its cache on the source file's path, and every host unpacks
+#   an FMU somewhere else (often a new temporary folder per run). So inside an FMU the model
+#   module is imported from a copy at a stable place, fmu-<module>-<digest>/ (import_model),
+#   and its kernels are cached in that folder: compiled once per FMU version and machine,
+#   wherever the FMU is unpacked.
+# Each kind keeps its CACHE_VERSIONS_KEPT most recently used versions (prune_cache).
 NUMBA_MIN = (0, 59)  # as pyproject.toml asks (tested with 0.68); an older numba means plain numpy
+CACHE_VERSIONS_KEPT = 4  # per kind: the source tree's kernels, and each FMU model module
+CACHE_GRACE_S = 3600.0  # a version used within this time is never pruned (a process may compile into it)
+STABLE_PREFIX = "fmu-"  # cache_root()/fmu-<model module>-<digest>/: an FMU's model module and its kernels
+_DIGEST = re.compile(r"[0-9a-f]{16}")
 
 
 def _jit_wanted() -> bool:
@@ -67,6 +92,11 @@ def _jit_wanted() -> bool:
 JIT_ENABLED = _jit_wanted()
 
 
+def cache_root() -> Path:
+    """``$XDG_CACHE_HOME/maglev-numba`` (default ``~/.cache/maglev-numba``): every cached kernel."""
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "maglev-numba"
+
+
 def _source_digest(folder: Path) -> str:
     """Digest of every Python file under ``folder``: the kernels of one module call those of
     others, and numba checks only the calling function's own file for changes, so compiled
@@ -78,43 +108,182 @@ def _source_digest(folder: Path) -> str:
     return h.hexdigest()[:16]
 
 
-def _configure_cache() -> Path | None:
-    """Point numba's cache at ``<user cache>/maglev-numba/<digest of the kernels' sources>``
-    unless NUMBA_CACHE_DIR is set; the cache folder, or None if no writable place is found
-    (then nothing is cached)."""
-    import numba
-
-    if os.environ.get("NUMBA_CACHE_DIR"):
-        return Path(os.environ["NUMBA_CACHE_DIR"])
-    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "maglev-numba"
+def prune_cache(root: Path, kind: re.Pattern[str], keep: int = CACHE_VERSIONS_KEPT, grace_s: float = CACHE_GRACE_S) -> list[Path]:
+    """Remove the folders of ``root`` whose names match ``kind`` except the ``keep`` most recently
+    used ones (by modification time, which each use renews) and any used within ``grace_s``.
+    Safe with concurrent processes: a folder is renamed away before it is deleted, and any
+    failure leaves it in place. Returns the folders removed."""
     try:
-        folder = base / _source_digest(Path(__file__).resolve().parent)
-        folder.mkdir(parents=True, exist_ok=True)
+        versions = [(p.stat().st_mtime, p) for p in root.iterdir() if p.is_dir() and kind.fullmatch(p.name)]
+    except OSError:
+        return []
+    now, removed = time.time(), []
+    for mtime, folder in sorted(versions, reverse=True)[keep:]:
+        if now - mtime < grace_s:
+            continue
+        trash = root / f".trash-{folder.name}-{os.getpid()}"
+        try:
+            os.rename(folder, trash)
+        except OSError:  # gone already, or another process is at it
+            continue
+        shutil.rmtree(trash, ignore_errors=True)
+        removed.append(folder)
+    return removed
+
+
+def _touch(folder: Path) -> None:
+    """Mark ``folder`` as just used (prune_cache keeps the most recently used versions)."""
+    try:
+        os.utime(folder)
+    except OSError:
+        pass
+
+
+def stable_copy(source: Path) -> Path | None:
+    """The copy of the module ``source`` at its stable place, ``cache_root()/fmu-<stem>-<digest>/``,
+    made if missing (atomically: written to a temporary folder, then renamed; the first of
+    concurrent processes wins, the others use its copy). The digest covers the module and this
+    support module, whose ``jit`` compiles its kernels. None if the cache cannot be written."""
+    root = cache_root()
+    try:
+        data = source.read_bytes()
+        digest = hashlib.sha256(data + b"\0" + Path(__file__).read_bytes()).hexdigest()[:16]
+        target = root / f"{STABLE_PREFIX}{source.stem}-{digest}"
+        copy = target / source.name
+        if copy.is_file():
+            _touch(target)
+            return copy
+        root.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(dir=root, prefix=f".{target.name}-"))
+        (staging / source.name).write_bytes(data)
+        try:
+            os.rename(staging, target)
+        except OSError:  # another process was first
+            shutil.rmtree(staging, ignore_errors=True)
+        prune_cache(root, re.compile(re.escape(f"{STABLE_PREFIX}{source.stem}-") + _DIGEST.pattern))
     except OSError:
         return None
-    numba.config.CACHE_DIR = str(folder)
+    return copy if copy.is_file() else None
+
+
+def import_model(name: str, folder: Path) -> ModuleType:
+    """Import the model module ``name`` that lies in ``folder`` (on ``sys.path``).
+
+    Inside an FMU (``folder`` is its ``resources/``, which holds pythonfmu's ``slavemodule.txt``)
+    and with numba in use, the module is imported from its :func:`stable_copy`, so that its
+    compiled kernels are found again whichever folder the FMU was unpacked to. Elsewhere, or
+    if no copy can be made, the module in ``folder`` is imported. A module of that name
+    already imported (by an earlier instance) is returned as it is (pythonfmu issue 228)."""
+    if name in sys.modules:
+        return sys.modules[name]
+    source = folder / f"{name}.py"
+    copy = stable_copy(source) if JIT_ENABLED and (folder / "slavemodule.txt").is_file() else None
+    if copy is None:
+        return importlib.import_module(name)
+    spec = importlib.util.spec_from_file_location(name, copy)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    try:
+        spec.loader.exec_module(module)
+    except BaseException:
+        del sys.modules[name]
+        raise
+    return module
+
+
+def _cache_folder(py_file: Path) -> Path | None:
+    """Where numba caches the kernels defined in ``py_file`` (None: nowhere writable)."""
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        return Path(os.environ["NUMBA_CACHE_DIR"])
+    if py_file.parent.parent == cache_root().resolve() and py_file.parent.name.startswith(STABLE_PREFIX):
+        return py_file.parent  # an FMU's model module at its stable place: its kernels beside it
+    return _source_tree_cache()
+
+
+@functools.cache
+def _source_tree_cache() -> Path | None:
+    """``cache_root()/<digest of this folder's sources>``, made (and old versions pruned) once."""
+    root = cache_root()
+    try:
+        folder = root / _source_digest(Path(__file__).resolve().parent)
+        if not folder.is_dir():
+            folder.mkdir(parents=True, exist_ok=True)
+            prune_cache(root, _DIGEST)
+        _touch(folder)
+    except OSError:
+        return None
     return folder
 
 
-_CACHE_FOLDER = _configure_cache() if JIT_ENABLED else None
-_CACHE = _CACHE_FOLDER is not None
-
-
 def jit_cache_is_cold() -> bool:
-    """True when the kernels will be compiled in this process: numba is used and nothing of
-    this version of their sources is cached yet (the first run after an install or change)."""
+    """True when the source tree's kernels will be compiled in this process: numba is used and
+    nothing of this version of their sources is cached yet (the first run after an install or change)."""
     if not JIT_ENABLED:
         return False
-    return _CACHE_FOLDER is None or not any(_CACHE_FOLDER.rglob("*.nbi"))
+    folder = _source_tree_cache()
+    return folder is None or not any(folder.rglob("*.nbi"))
 
 
 def jit(fn: Callable) -> Callable:
-    """``numba.njit(cache=True)`` when :data:`JIT_ENABLED`, else ``fn`` itself (plain numpy)."""
+    """``numba.njit(cache=True)`` when :data:`JIT_ENABLED`, else ``fn`` itself (plain numpy).
+
+    The cache folder (:func:`_cache_folder`) is given to numba only while it sets the function
+    up (numba picks its cache location then): numba's process-wide setting, which the host
+    process may use for its own code, is left as it was."""
     if not JIT_ENABLED:
         return fn
     import numba
 
-    return numba.njit(cache=_CACHE, error_model="numpy")(fn)
+    folder = _cache_folder(Path(fn.__code__.co_filename).resolve())
+    if folder is None:
+        return numba.njit(cache=False, error_model="numpy")(fn)
+    saved = numba.config.CACHE_DIR
+    numba.config.CACHE_DIR = str(folder)
+    try:
+        return numba.njit(cache=True, error_model="numpy")(fn)
+    finally:
+        numba.config.CACHE_DIR = saved
+
+
+# --- pythonfmu runs the FMU script again at every instantiation --------------------------------
+STALE_RUNS_KEPT = 8  # earlier runs of an FMU script whose classes may wait to be released
+_RELEASED: weakref.WeakSet[type] = weakref.WeakSet()  # released, waiting for the garbage collector
+
+
+def release_stale_classes(module_name: str, keep: int = STALE_RUNS_KEPT) -> int:
+    """Let the classes of earlier runs of the FMU script ``module_name`` be garbage-collected.
+
+    pythonfmu's ``findClass`` executes the whole script again at every ``fmi2Instantiate`` and
+    leaks a list of the MRO of every class the script defines (docs/pythonfmu_defects.md),
+    which keeps those classes, their functions and their code alive: ~25-70 KiB per
+    instantiation, for ever. Such a list holds exactly ``cls.__mro__`` of a class of that
+    module that is not the module's own class of that name; this empties those lists, once
+    more than ``keep`` earlier runs have left classes (finding the lists scans every object:
+    ~25 ms in our master, so it is done once per ``keep`` instantiations). The wrapper scripts
+    call it at the top. Returns the number of lists emptied."""
+    module = sys.modules.get(module_name)
+    if module is None:
+        return 0
+    own = {name: obj for name, obj in vars(module).items() if isinstance(obj, type) and obj.__module__ == module_name}
+    bases = {base for cls in own.values() for base in cls.__bases__}
+    stale = [
+        cls
+        for base in bases
+        for cls in type.__subclasses__(base)
+        if cls.__module__ == module_name and own.get(cls.__name__) is not cls and cls not in _RELEASED
+    ]
+    runs = max((sum(c.__name__ == name for c in stale) for name in own), default=0)
+    if runs <= keep:
+        return 0
+    ids = {id(c) for c in stale}
+    emptied = 0
+    for ref in gc.get_referrers(*stale):
+        if type(ref) is list and ref and id(ref[0]) in ids and len(ref) == len(ref[0].__mro__):
+            if all(a is b for a, b in zip(ref, ref[0].__mro__)):
+                ref.clear()
+                emptied += 1
+    _RELEASED.update(stale)
+    return emptied
 
 
 # --- pure helpers ------------------------------------------------------------------------------

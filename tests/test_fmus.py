@@ -409,19 +409,28 @@ def test_contact_with_the_rail_stops_the_step(fmus: dict[str, Path], unzipped: d
 # --- all three together --------------------------------------------------------------------
 def test_three_fmus_in_one_process_coupled(fmus: dict[str, Path], unzipped: dict[str, str]) -> None:
     """Closed loop at rest on the rigid approach: everything stays in equilibrium, and each
-    FMU imported its model module and its support module from an FMU's resources folder of
-    its own kind (pythonfmu imports a module name once per process: another test may have
-    loaded the same FMU from another folder first), never from the source tree."""
+    FMU imported its support module from an FMU's resources folder of its own kind and its
+    model module from that file's stable copy (pythonfmu imports a module name once per
+    process: another test may have loaded the same FMU from another folder first), never
+    from the source tree."""
     v = make(fmus, unzipped, "vehicle", name="v")
     g = make(fmus, unzipped, "guideway", {"profile": "none"}, name="g")
     c = make(fmus, unzipped, "controller", name="c")
     try:
         for key in ("vehicle", "guideway", "controller"):
-            for module in (sys.modules[f"maglev_{key}_model"], sys.modules[f"maglev_{key}_fmu_support"]):
-                source = Path(module.__file__).resolve()
-                assert source.parent.name == "resources" and not source.is_relative_to(ROOT / "fmus")
-                md = read_model_description(str(source.parent.parent / "modelDescription.xml"))
-                assert md.coSimulation.modelIdentifier == read_model_description(str(fmus[key])).coSimulation.modelIdentifier
+            support_file = Path(sys.modules[f"maglev_{key}_fmu_support"].__file__).resolve()
+            resources = support_file.parent
+            assert resources.name == "resources" and not support_file.is_relative_to(ROOT / "fmus")
+            md = read_model_description(str(resources.parent / "modelDescription.xml"))
+            assert md.coSimulation.modelIdentifier == read_model_description(str(fmus[key])).coSimulation.modelIdentifier
+            # the model module: with numba, from its stable copy in the kernel cache
+            # (support.import_model), else from resources; either way the file of an FMU of its kind
+            model_file = Path(sys.modules[f"maglev_{key}_model"].__file__).resolve()
+            if sys.modules[f"maglev_{key}_fmu_support"].JIT_ENABLED:
+                assert model_file.parent.name.startswith(f"fmu-maglev_{key}_model-")
+            else:
+                assert model_file.parent.name == "resources"
+            assert model_file.read_bytes() == (resources / model_file.name).read_bytes()
         f0 = veh.VehicleParams().static_magnet_force_n
         for _ in range(20):
             for name in ("w_magnet", "wdot_magnet"):

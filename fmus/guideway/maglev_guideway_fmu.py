@@ -23,9 +23,13 @@ import numpy as np
 from pythonfmu import Boolean, Fmi2Causality, Integer, String
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import maglev_guideway_model as model  # noqa: E402 - must follow the sys.path entry above
-
 import fmus.maglev_fmu_support as support  # noqa: E402 - in the FMU: maglev_guideway_fmu_support (fmus/build.py)
+
+support.release_stale_classes(__name__)  # pythonfmu runs this file again at every instantiation
+
+# the model module: inside an FMU imported from a stable copy, where numba finds the compiled
+# kernels again wherever the FMU was unpacked (support.import_model)
+model = support.import_model("maglev_guideway_model", Path(__file__).resolve().parent)
 
 N_LOADS = 16  # magnets of the vehicle
 N_POINTS = 8  # gap sensors of the vehicle
