@@ -118,9 +118,8 @@ def main(argv: list[str] | None = None) -> int:
                 (err.strip().splitlines()[-1] for (rc, _, err), k in zip(mine, kinds) if k == "other" and err.strip()), ""
             )
         name = f"MAGLEV_JIT={jit}, {unpack} unpack"
-        print(
-            f"{name:26s} {len(mine):9d} {counts['clean']:6d} {counts['abort']:6d} {counts['segv']:5d} {counts['other']:6d}  {first[:60]}"
-        )
+        numbers = f"{len(mine):9d} {counts['clean']:6d} {counts['abort']:6d} {counts['segv']:5d} {counts['other']:6d}"
+        print(f"{name:26s} {numbers}  {first[:60]}")
     return 1 if total_bad else 0
 
 
