@@ -29,6 +29,7 @@ when called); nothing from the rest of the project.
 
 from __future__ import annotations
 
+import ctypes
 import functools
 import gc
 import hashlib
@@ -246,6 +247,23 @@ def jit(fn: Callable) -> Callable:
 
 
 # --- pythonfmu runs the FMU script again at every instantiation --------------------------------
+def handle_rerun(module_globals: dict[str, Any], module_locals: dict[str, Any]) -> bool:
+    """Called at the top of each FMU script: undo what pythonfmu's re-run of the script does.
+
+    At every ``fmi2Instantiate`` pythonfmu's ``findClass`` runs the whole script again, into
+    the module's globals with fresh locals, then releases the module's ``__dict__``, a
+    reference it never owned, and leaks the classes the run defined (docs/pythonfmu_defects.md,
+    item 6). In such a run (``module_locals`` is not ``module_globals``) this gives the
+    ``__dict__`` the reference that will be taken from it (so its count never reaches zero
+    while the module lives) and lets the classes of earlier runs go
+    (:func:`release_stale_classes`). Returns True in such a run, False in an import."""
+    if module_locals is module_globals:
+        return False
+    ctypes.pythonapi.Py_IncRef(ctypes.py_object(module_globals))
+    release_stale_classes(module_globals["__name__"])
+    return True
+
+
 STALE_RUNS_KEPT = 8  # earlier runs of an FMU script whose classes may wait to be released
 _RELEASED: weakref.WeakSet[type] = weakref.WeakSet()  # released, waiting for the garbage collector
 
@@ -259,8 +277,8 @@ def release_stale_classes(module_name: str, keep: int = STALE_RUNS_KEPT) -> int:
     instantiation, for ever. Such a list holds exactly ``cls.__mro__`` of a class of that
     module that is not the module's own class of that name; this empties those lists, once
     more than ``keep`` earlier runs have left classes (finding the lists scans every object:
-    ~25 ms in our master, so it is done once per ``keep`` instantiations). The wrapper scripts
-    call it at the top. Returns the number of lists emptied."""
+    ~25 ms in our master, so it is done once per ``keep`` instantiations). Called by
+    :func:`handle_rerun`. Returns the number of lists emptied."""
     module = sys.modules.get(module_name)
     if module is None:
         return 0

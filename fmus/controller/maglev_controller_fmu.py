@@ -20,7 +20,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import fmus.maglev_fmu_support as support  # noqa: E402 - in the FMU: maglev_controller_fmu_support (fmus/build.py)
 
-support.release_stale_classes(__name__)  # pythonfmu runs this file again at every instantiation
+support.handle_rerun(globals(), locals())  # pythonfmu runs this file again at every instantiation
 
 # the model module: inside an FMU imported from a stable copy, where numba finds the compiled
 # kernels again wherever the FMU was unpacked (support.import_model)

@@ -30,9 +30,7 @@
  *    (pythonfmu drops every message, the text of a Python exception included, unless debug
  *    logging is on); debug messages (status OK) only when the host asked for them;
  *  - never calls pythonfmu again for an instance that returned fmi2Fatal: pythonfmu has
- *    already released that instance's Python objects, and freeing it would release them twice;
- *  - compensates a reference that pythonfmu's findClass drops on the FMU module's __dict__
- *    at every instantiation.
+ *    already released that instance's Python objects, and freeing it would release them twice.
  * This library is linked with -z nodelete: a host's dlclose keeps it (and pythonfmu's binary,
  * and Python) loaded, so the exit handler and the Python objects of the FMU stay valid.
  */
@@ -85,18 +83,11 @@ static struct {
     fmi2GetStringStatusTYPE *GetStringStatus;
 } R;
 
-/* --- the few Python C-API functions the loader itself calls (found in the process) ------- */
+/* --- the Python C-API functions the loader itself calls (found in the process) ------------ */
 static struct {
     int (*IsInitialized)(void);
     void (*InitializeEx)(int);
     void *(*Eval_SaveThread)(void);
-    int (*GILState_Ensure)(void); /* PyGILState_STATE is an enum */
-    void (*GILState_Release)(int);
-    void *(*ImportModule)(const char *);
-    void *(*Import_GetModuleDict)(void);
-    void *(*Dict_GetItemString)(void *, const char *);
-    void *(*Module_GetDict)(void *);
-    void (*IncRef)(void *);
 } Py;
 
 static pthread_mutex_t g_lock = PTHREAD_MUTEX_INITIALIZER;
@@ -108,7 +99,6 @@ static char g_stem[256];               /* <modelIdentifier> */
 static char g_record_path[PATH_MAX + 64]; /* resources/maglev_python.txt */
 static char g_libpython[PATH_MAX], g_home[PATH_MAX], g_version[64];
 static char *g_pythonpath;             /* from the record, ':'-separated */
-static char g_module[256];             /* resources/slavemodule.txt: the FMU's Python module */
 
 /* One instance: pythonfmu's component and what the loader keeps for it. */
 typedef struct {
@@ -224,13 +214,6 @@ static void read_record(void)
     }
     free(line);
     fclose(f);
-    char module_file[PATH_MAX + 32];
-    snprintf(module_file, sizeof module_file, "%s/../../resources/slavemodule.txt", g_folder);
-    FILE *m = fopen(module_file, "r");
-    if (m) {
-        if (fgets(g_module, sizeof g_module, m)) trim(g_module);
-        fclose(m);
-    }
 }
 
 static void at_exit(void);
@@ -271,13 +254,6 @@ static int load(const fmi2CallbackFunctions *cb, const char *name)
     *(void **)(&Py.IsInitialized) = dlsym(RTLD_DEFAULT, "Py_IsInitialized");
     *(void **)(&Py.InitializeEx) = dlsym(RTLD_DEFAULT, "Py_InitializeEx");
     *(void **)(&Py.Eval_SaveThread) = dlsym(RTLD_DEFAULT, "PyEval_SaveThread");
-    *(void **)(&Py.GILState_Ensure) = dlsym(RTLD_DEFAULT, "PyGILState_Ensure");
-    *(void **)(&Py.GILState_Release) = dlsym(RTLD_DEFAULT, "PyGILState_Release");
-    *(void **)(&Py.ImportModule) = dlsym(RTLD_DEFAULT, "PyImport_ImportModule");
-    *(void **)(&Py.Import_GetModuleDict) = dlsym(RTLD_DEFAULT, "PyImport_GetModuleDict");
-    *(void **)(&Py.Dict_GetItemString) = dlsym(RTLD_DEFAULT, "PyDict_GetItemString");
-    *(void **)(&Py.Module_GetDict) = dlsym(RTLD_DEFAULT, "PyModule_GetDict");
-    *(void **)(&Py.IncRef) = dlsym(RTLD_DEFAULT, "Py_IncRef");
 
     char path[PATH_MAX + 300];
     snprintf(path, sizeof path, "%s/%s.pythonfmu.so", g_folder, g_stem);
@@ -330,19 +306,6 @@ static void at_exit(void)
      * joins a thread that ended long ago: no Python code runs, whatever instances are left.
      * Afterwards both pythonfmu's static destructor and its ELF destructor find an empty pointer. */
     if (g_finalize) g_finalize();
-}
-
-/* pythonfmu's findClass calls Py_DECREF on the borrowed dict of the FMU's module once per
- * instantiation that got as far as importing it: give that reference back. */
-static void restore_module_dict_reference(void)
-{
-    if (!g_module[0] || !Py.GILState_Ensure || !Py.Import_GetModuleDict || !Py.Dict_GetItemString || !Py.Module_GetDict ||
-        !Py.IncRef)
-        return;
-    int gil = Py.GILState_Ensure();
-    void *module = Py.Dict_GetItemString(Py.Import_GetModuleDict(), g_module); /* borrowed */
-    if (module) Py.IncRef(Py.Module_GetDict(module));
-    Py.GILState_Release(gil);
 }
 
 static int python_alive(void) { return !Py.IsInitialized || Py.IsInitialized(); }
@@ -440,7 +403,6 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
     }
     /* pythonfmu always logs to forward_log, which passes on what the host wants */
     inst->real = R.Instantiate(instanceName, fmuType, fmuGUID, fmuResourceLocation, &inst->callbacks, visible, fmi2True);
-    restore_module_dict_reference();
     pthread_mutex_unlock(&g_lock);
 
     if (!inst->real) {
