@@ -54,6 +54,14 @@ def fmus() -> dict[str, Path]:
 
 
 @pytest.fixture(scope="module")
+def loader() -> None:
+    """Our FMUs carry the loader (it is built where there is a C compiler and a shared libpython)."""
+    binary, reason = build.compile_loader()
+    if binary is None:
+        pytest.skip(f"the FMUs have no loader here: {reason}")
+
+
+@pytest.fixture(scope="module")
 def c_host(tmp_path_factory: pytest.TempPathFactory) -> Path:
     cc = build.c_compiler()
     if cc is None:
@@ -131,7 +139,7 @@ PYTHON_HOST = textwrap.dedent(
 # --- a C host -----------------------------------------------------------------------------------
 @pytest.mark.parametrize("keys", [("vehicle",), ("guideway",), ("controller",), build.CORE_FMUS])
 def test_c_host_with_an_empty_environment_runs_our_fmus_and_exits_cleanly(
-    keys: tuple[str, ...], fmus: dict[str, Path], c_host: Path, tmp_path: Path
+    keys: tuple[str, ...], fmus: dict[str, Path], c_host: Path, loader: None, tmp_path: Path
 ) -> None:
     """Before the loader: ``undefined symbol: _Py_NoneStruct``; with libpython preloaded by
     hand, ``free(): corrupted unsorted chunks`` at exit (and a segfault in Py_Finalize once the
@@ -158,8 +166,8 @@ def test_c_host_with_an_empty_environment_runs_our_fmus_and_exits_cleanly(
         assert any(float(v) != 0.0 for values in got.values() for v in values)
 
 
-def test_loader_passes_errors_to_the_logger_with_logging_off_and_refuses_a_failed_instance(
-    fmus: dict[str, Path], c_host: Path, tmp_path: Path
+def test_c_host_learns_which_module_is_missing(
+    fmus: dict[str, Path], c_host: Path, loader: None, tmp_path: Path
 ) -> None:
     """A missing module in the FMU's Python: pythonfmu returns NULL and logs nothing unless
     debug logging is on; the loader passes the exception on (naming the module) and says
@@ -278,7 +286,7 @@ def test_python_host_releases_every_pythonfmu_helper_before_its_static_destructo
 
 
 def test_c_host_releases_the_pythonfmu_helper_before_its_static_destructor(
-    fmus: dict[str, Path], c_host: Path, tmp_path: Path
+    fmus: dict[str, Path], c_host: Path, loader: None, tmp_path: Path
 ) -> None:
     args, _ = host_arguments(fmus, build.CORE_FMUS, tmp_path)
     events = exit_events([str(c_host), "2", "0.001", *args], {}, tmp_path)
@@ -331,7 +339,7 @@ def test_a_failing_instantiation_is_a_clear_error_with_exit_2(faulty_controller:
     assert "ValueError('broken on purpose')" in proc.stderr
 
 
-def test_a_missing_module_in_our_fmu_is_named_through_the_loader(fmus: dict[str, Path], tmp_path: Path) -> None:
+def test_a_missing_module_in_our_fmu_is_named_through_the_loader(fmus: dict[str, Path], loader: None, tmp_path: Path) -> None:
     """Our FMU, loggingOn false: the loader still passes pythonfmu's message on (a subprocess:
     the module names of our FMUs are taken in this one)."""
     broken = patched(
@@ -349,7 +357,9 @@ def test_a_missing_module_in_our_fmu_is_named_through_the_loader(fmus: dict[str,
     assert "the FMU's Python code failed in the Python interpreter of the host process" in proc.stderr
 
 
-def test_loader_logs_errors_with_logging_off_and_frees_a_failed_instance_safely(fmus: dict[str, Path], tmp_path: Path) -> None:
+def test_loader_logs_errors_with_logging_off_and_frees_a_failed_instance_safely(
+    fmus: dict[str, Path], loader: None, tmp_path: Path
+) -> None:
     """A bad parameter: pythonfmu's fatal status, with the reasons logged through the logger
     although loggingOn is false; freeing that instance afterwards is safe (pythonfmu would
     release its Python objects a second time), and every other call is refused."""
