@@ -225,22 +225,20 @@ class FmuUnit:
         )
 
         callbacks = fmi2CallbackFunctions()
+        # no fmpy.logging.addLoggerProxy: it keeps one logger for the whole process, so the
+        # messages of every unit (and of fmpy's default callbacks) would reach the last one
         callbacks.logger = fmi2CallbackLoggerTYPE(self._log)
         callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
         callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
-        try:  # fmpy's proxy formats printf-style messages before they reach _log
-            from fmpy.logging import addLoggerProxy
-
-            addLoggerProxy(ctypes.byref(callbacks))
-        except Exception:  # noqa: BLE001 - without it the messages arrive unformatted
-            pass
         self._callbacks = callbacks
         return callbacks
 
     def _log(self, env: Any, instance: bytes | None, status: int, category: bytes | None, message: bytes | None) -> None:
         if status < _FMI_WARNING or status > len(_STATUS) - 1:
             return
-        text = (message or b"").decode("utf-8", "replace").strip()
+        # the message is a printf format; printf arguments cannot reach Python (ours pass none
+        # and double their '%')
+        text = (message or b"").decode("utf-8", "replace").strip().replace("%%", "%")
         self.messages.append(f"[{_STATUS[status]}] {text}")
 
     def _with_log(self, message: str) -> str:

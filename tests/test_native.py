@@ -166,9 +166,7 @@ def test_c_host_with_an_empty_environment_runs_our_fmus_and_exits_cleanly(
         assert any(float(v) != 0.0 for values in got.values() for v in values)
 
 
-def test_c_host_learns_which_module_is_missing(
-    fmus: dict[str, Path], c_host: Path, loader: None, tmp_path: Path
-) -> None:
+def test_c_host_learns_which_module_is_missing(fmus: dict[str, Path], c_host: Path, loader: None, tmp_path: Path) -> None:
     """A missing module in the FMU's Python: pythonfmu returns NULL and logs nothing unless
     debug logging is on; the loader passes the exception on (naming the module) and says
     which Python it ran in."""
@@ -563,3 +561,20 @@ def test_a_new_version_prunes_the_old_ones(tmp_path: Path, monkeypatch: pytest.M
     assert len(versions) == support.CACHE_VERSIONS_KEPT
     newest = {(p / "maglev_demo_model.py").read_text() for p in versions}
     assert newest == {f"VERSION = {v}\n" for v in range(3, support.CACHE_VERSIONS_KEPT + 3)}
+
+
+def test_each_unit_keeps_its_own_messages(fmus: dict[str, Path], faulty_controller: Path) -> None:
+    """The faulty controller started first, another unit after it: the failure's text is in the
+    faulty unit's error and nowhere else (fmpy's logger proxy would have sent every unit's
+    messages to the unit started last)."""
+    faulty = FmuUnit("faulty", UnitSpec(faulty_controller, {}))
+    other = FmuUnit("other", UnitSpec(fmus["controller"], {}))
+    try:
+        faulty.start(0.0)
+        other.start(0.0)
+        with pytest.raises(FmuFailure, match=r"(?s)faulty \(MaglevFaultyController.fmu\).*faulty logged:.*simulated failure"):
+            faulty.do_step(0.02, 0.001)
+        assert not other.messages
+    finally:
+        faulty.free()
+        other.free()
