@@ -140,23 +140,32 @@ def _touch(folder: Path) -> None:
         pass
 
 
-def stable_copy(source: Path) -> Path | None:
+def stable_copy(source: Path, data: tuple[str, ...] = ()) -> Path | None:
     """The copy of the module ``source`` at its stable place, ``cache_root()/fmu-<stem>-<digest>/``,
-    made if missing (atomically: written to a temporary folder, then renamed; the first of
-    concurrent processes wins, the others use its copy). The digest covers the module and this
-    support module, whose ``jit`` compiles its kernels. None if the cache cannot be written."""
+    with the folders ``data`` beside it that it reads (e.g. ``profiles``), made if missing
+    (atomically: written to a temporary folder, then renamed; the first of concurrent
+    processes wins, the others use its copy). The digest covers those files and this support
+    module, whose ``jit`` compiles the kernels. None if the cache cannot be written."""
     root = cache_root()
     try:
-        data = source.read_bytes()
-        digest = hashlib.sha256(data + b"\0" + Path(__file__).read_bytes()).hexdigest()[:16]
-        target = root / f"{STABLE_PREFIX}{source.stem}-{digest}"
+        files = {source.name: source.read_bytes()}
+        for folder in data:
+            for path in sorted((source.parent / folder).rglob("*")):
+                if path.is_file():
+                    files[path.relative_to(source.parent).as_posix()] = path.read_bytes()
+        h = hashlib.sha256(Path(__file__).read_bytes())
+        for name, content in files.items():
+            h.update(b"\0" + name.encode() + b"\0" + content)
+        target = root / f"{STABLE_PREFIX}{source.stem}-{h.hexdigest()[:16]}"
         copy = target / source.name
         if copy.is_file():
             _touch(target)
             return copy
         root.mkdir(parents=True, exist_ok=True)
         staging = Path(tempfile.mkdtemp(dir=root, prefix=f".{target.name}-"))
-        (staging / source.name).write_bytes(data)
+        for name, content in files.items():
+            (staging / name).parent.mkdir(parents=True, exist_ok=True)
+            (staging / name).write_bytes(content)
         try:
             os.rename(staging, target)
         except OSError:  # another process was first
@@ -167,18 +176,19 @@ def stable_copy(source: Path) -> Path | None:
     return copy if copy.is_file() else None
 
 
-def import_model(name: str, folder: Path) -> ModuleType:
+def import_model(name: str, folder: Path, data: tuple[str, ...] = ()) -> ModuleType:
     """Import the model module ``name`` that lies in ``folder`` (on ``sys.path``).
 
     Inside an FMU (``folder`` is its ``resources/``, which holds pythonfmu's ``slavemodule.txt``)
-    and with numba in use, the module is imported from its :func:`stable_copy`, so that its
-    compiled kernels are found again whichever folder the FMU was unpacked to. Elsewhere, or
-    if no copy can be made, the module in ``folder`` is imported. A module of that name
-    already imported (by an earlier instance) is returned as it is (pythonfmu issue 228)."""
+    and with numba in use, the module is imported from its :func:`stable_copy` (with the data
+    folders ``data`` it reads beside it), so that its compiled kernels are found again
+    whichever folder the FMU was unpacked to. Elsewhere, or if no copy can be made, the module
+    in ``folder`` is imported. A module of that name already imported (by an earlier instance)
+    is returned as it is (pythonfmu issue 228)."""
     if name in sys.modules:
         return sys.modules[name]
     source = folder / f"{name}.py"
-    copy = stable_copy(source) if JIT_ENABLED and (folder / "slavemodule.txt").is_file() else None
+    copy = stable_copy(source, data) if JIT_ENABLED and (folder / "slavemodule.txt").is_file() else None
     if copy is None:
         return importlib.import_module(name)
     spec = importlib.util.spec_from_file_location(name, copy)

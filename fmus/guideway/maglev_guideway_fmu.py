@@ -29,7 +29,7 @@ support.handle_rerun(globals(), locals())  # pythonfmu runs this file again at e
 
 # the model module: inside an FMU imported from a stable copy, where numba finds the compiled
 # kernels again wherever the FMU was unpacked (support.import_model)
-model = support.import_model("maglev_guideway_model", Path(__file__).resolve().parent)
+model = support.import_model("maglev_guideway_model", Path(__file__).resolve().parent, data=("profiles",))
 
 N_LOADS = 16  # magnets of the vehicle
 N_POINTS = 8  # gap sensors of the vehicle
