@@ -184,7 +184,12 @@ def cmd_stability(args: argparse.Namespace) -> int:
 # --- FMUs and SSP -----------------------------------------------------------------------------
 def cmd_build(args: argparse.Namespace) -> int:
     """Build, then validate with fmpy (an FMU that fails validation: exit 1)."""
+    from fmus.build import native_note
+
     paths = _api().build_fmus(args.out, args.only)
+    note = native_note()  # the FMUs could not get our loader: what a host without Python needs
+    if note:
+        print(note, file=sys.stderr)
     for key, path in paths.items():
         print(f"{key:15s} {path}  valid")
     return EXIT_OK
