@@ -54,11 +54,14 @@ HERE = Path(__file__).resolve().parent
 PROJECT_ROOT = HERE.parent
 BUILD_TIMEOUT_S = 600.0
 SUPPORT = HERE / "maglev_fmu_support.py"  # shipped in every FMU as FmuSpec.support_module
+CHANNELS = HERE / "maglev_fmu_channels.py"  # shipped in the controller FMUs as <fmu>_fmu_channels
+# the project modules an FMU ships under names of its own: module -> suffix of the FMU's name
+SHARED_SUFFIX = {"maglev_fmu_support": "_fmu_support", "maglev_fmu_channels": "_fmu_channels"}
 LOADER = HERE / "loader" / "maglev_fmu_loader.c"  # the linux64 binary of every FMU (docs/native.md)
 LOADER_HEADERS = HERE / "loader" / "fmi2"
 PYTHON_RECORD = "maglev_python.txt"  # in resources/: the Python the FMU was built with, read by the loader
-# the import lines of SUPPORT that stage_source rewrites (indented ones too)
-_SUPPORT_IMPORT = re.compile(r"^(\s*import |\s*from )fmus\.maglev_fmu_support(?= as | import )", re.M)
+# the import lines of the shared modules that stage_source rewrites (indented ones too)
+_SUPPORT_IMPORT = re.compile(r"^(\s*import |\s*from )fmus\.(maglev_fmu_support|maglev_fmu_channels)(?= as | import )", re.M)
 _FMUS_IMPORT = re.compile(r"^\s*(?:import|from)\s+fmus\b.*$", re.M)
 
 
@@ -70,15 +73,20 @@ class FmuSpec:
     script: Path
     model: Path
     data: tuple[tuple[Path, str], ...] = ()  # (file, folder inside resources)
+    shared: tuple[Path, ...] = (SUPPORT,)  # the project modules it ships (SHARED_SUFFIX)
 
     @property
     def support_module(self) -> str:
         """The name of the support module inside this FMU, e.g. ``maglev_vehicle_fmu_support``."""
         return f"{self.name}_fmu_support"
 
+    def shared_name(self, module: Path) -> str:
+        """The name of a shared module inside this FMU, e.g. ``maglev_controller_fmu_channels``."""
+        return self.name + SHARED_SUFFIX[module.stem]
+
     @property
     def sources(self) -> list[Path]:
-        return [self.script, self.model, SUPPORT, Path(__file__).resolve(), LOADER, *(f for f, _ in self.data)]
+        return [self.script, self.model, *self.shared, Path(__file__).resolve(), LOADER, *(f for f, _ in self.data)]
 
 
 SPECS: dict[str, FmuSpec] = {
@@ -90,13 +98,17 @@ SPECS: dict[str, FmuSpec] = {
         ((HERE / "guideway/profiles/kimm02_synthetic.csv", "profiles"),),
     ),
     "controller": FmuSpec(
-        "maglev_controller", HERE / "controller/maglev_controller_fmu.py", HERE / "controller/maglev_controller_model.py"
+        "maglev_controller",
+        HERE / "controller/maglev_controller_fmu.py",
+        HERE / "controller/maglev_controller_model.py",
+        shared=(SUPPORT, CHANNELS),
     ),
     # an alternative controller with the same interface (issue 6): [cosim] controller_fmu = "pid"
     "pid_controller": FmuSpec(
         "maglev_pid_controller",
         HERE / "controller_pid/maglev_pid_controller_fmu.py",
         HERE / "controller_pid/maglev_pid_controller_model.py",
+        shared=(SUPPORT, CHANNELS),
     ),
 }
 
@@ -361,12 +373,13 @@ def native_files(fmu: Path) -> dict[str, bytes]:
 
 
 # --- building ---------------------------------------------------------------------------------
-def stage_source(text: str, support_module: str) -> str:
-    """The staged copy of a wrapper script or model module: its ``import
-    fmus.maglev_fmu_support as NAME`` / ``from fmus.maglev_fmu_support import ...`` lines
-    import ``support_module`` (the FMU's own copy) instead. Raises ValueError if another
-    import of the ``fmus`` package is left, since an FMU cannot import the project."""
-    staged = _SUPPORT_IMPORT.sub(lambda m: m.group(1) + support_module, text)
+def stage_source(text: str, fmu_name: str) -> str:
+    """The staged copy of a wrapper script, model or shared module of the FMU ``fmu_name``:
+    its ``import fmus.maglev_fmu_support as NAME`` / ``from fmus.maglev_fmu_support import
+    ...`` lines (and those of ``fmus.maglev_fmu_channels``) import the FMU's own copy instead
+    (``<fmu_name>_fmu_support``, SHARED_SUFFIX). Raises ValueError if another import of the
+    ``fmus`` package is left, since an FMU cannot import the project."""
+    staged = _SUPPORT_IMPORT.sub(lambda m: m.group(1) + fmu_name + SHARED_SUFFIX[m.group(2)], text)
     left = [line.strip() for line in _FMUS_IMPORT.findall(staged)]
     if left:
         raise ValueError(f"a staged FMU module cannot import the project: {left}")
@@ -374,13 +387,18 @@ def stage_source(text: str, support_module: str) -> str:
 
 
 def _stage(spec: FmuSpec, staging: Path) -> None:
-    """Write the script, the model (both through :func:`stage_source`) and the support module
-    under the FMU's own name into ``staging``."""
-    for src in (spec.script, spec.model):
-        dst = staging / src.name
-        dst.write_text(stage_source(src.read_text(encoding="utf-8"), spec.support_module), encoding="utf-8")
+    """Write the script, the model and the shared modules (under the FMU's own names) into
+    ``staging``: through :func:`stage_source`, but for the support module, which imports
+    nothing of the project and is shipped as it is (its docstring shows the import lines)."""
+    targets = [(spec.script, spec.script.name), (spec.model, spec.model.name)]
+    targets += [(module, f"{spec.shared_name(module)}.py") for module in spec.shared]
+    for src, name in targets:
+        dst = staging / name
+        if src.stem == SUPPORT.stem:
+            shutil.copy2(src, dst)
+            continue
+        dst.write_text(stage_source(src.read_text(encoding="utf-8"), spec.name), encoding="utf-8")
         shutil.copystat(src, dst)
-    shutil.copy2(SUPPORT, staging / f"{spec.support_module}.py")
 
 
 def _interface_of(spec: FmuSpec, staging: Path) -> tuple[dict[str, str], dict[str, list[str]]]:
@@ -421,7 +439,7 @@ def build_fmu(key: str, out_dir: Path) -> Path:
         # modules from the staging folder: forget them, so that FMUs loaded later in this
         # process import their own copies from their resources (pythonfmu issue 228).
         sys.path[:] = saved_path
-        for name in {spec.script.stem, spec.model.stem, spec.support_module} - loaded:
+        for name in {spec.script.stem, spec.model.stem, *map(spec.shared_name, spec.shared)} - loaded:
             sys.modules.pop(name, None)
     return target
 
@@ -433,7 +451,7 @@ def _build_into(spec: FmuSpec, target: Path) -> None:
         staging = Path(tmp) / "src"
         staging.mkdir()
         _stage(spec, staging)
-        project_files = [staging / spec.model.name, staging / f"{spec.support_module}.py"]
+        project_files = [staging / spec.model.name, *(staging / f"{spec.shared_name(m)}.py" for m in spec.shared)]
         for file, folder in spec.data:
             (staging / folder).mkdir(exist_ok=True)
             shutil.copy2(file, staging / folder)

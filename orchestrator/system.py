@@ -31,9 +31,7 @@ class Connection:
     rate over the step after the next (the guideway's ``wdot_*_step2``), for a master that
     reads outputs right after the step and sets inputs only then (``jacobi-plain`` and the
     generic masters of other tools): the receiver's outputs after the step then follow the
-    source's path instead of one step stale. ``generic_rate = False``: the rate link is made
-    only by masters that exchange at the consistent point; in a generic master it makes the
-    loop unstable (the controller's ``voltage_rate``: docs/interface.md).
+    source's path instead of one step stale.
     """
 
     src_unit: str
@@ -44,14 +42,11 @@ class Connection:
     rate_src: str | None = None
     preview: str | None = None
     preview_src: str | None = None
-    generic_rate: bool = True
 
     def for_scheme(self, scheme: str) -> Connection:
         """The links a master of ``scheme`` makes: ``jacobi-plain`` (a generic master) moves
-        previews and no rate marked ``generic_rate = False``; the others no preview."""
-        if scheme == "jacobi-plain":
-            return self if self.generic_rate else replace(self, rate_src=None)
-        return replace(self, preview=None, preview_src=None)
+        the previews, the consistent-point schemes need none."""
+        return self if scheme == "jacobi-plain" else replace(self, preview=None, preview_src=None)
 
 
 @dataclass
@@ -90,8 +85,12 @@ def default_connections(controller_rates: bool = True) -> list[Connection]:
         else:
             conns.append(Connection("vehicle", acc, "controller", acc))
             conns.append(Connection("vehicle", gap, "controller", gap))
-        voltage, rate = f"voltage[{i + 1}]", f"voltage_rate[{i + 1}]"
-        conns.append(Connection("controller", voltage, "vehicle", voltage, rate=rate, rate_src=rate, generic_rate=False))
+        # The voltage is held through a step (its rate input is set only by corrector passes, to
+        # the secant of the last pass). Extrapolating it with the controller's voltage_rate
+        # makes the loop unstable: a generic Jacobi at 1 ms (spectral radius 1.23), our
+        # Gauss-Seidel and Jacobi from 1.5 ms on (docs/interface.md).
+        voltage = f"voltage[{i + 1}]"
+        conns.append(Connection("controller", voltage, "vehicle", voltage, rate=f"voltage_rate[{i + 1}]"))
     return conns
 
 

@@ -632,22 +632,26 @@ def test_build_in_process_leaves_no_modules_behind(tmp_path: Path) -> None:
 
 
 def test_staging_renames_the_support_import_and_rejects_other_project_imports() -> None:
-    text = "import fmus.maglev_fmu_support as support\n    from fmus.maglev_fmu_support import voltage\n"
-    staged = build.stage_source(text, "maglev_x_fmu_support")
-    assert staged == "import maglev_x_fmu_support as support\n    from maglev_x_fmu_support import voltage\n"
+    text = "import fmus.maglev_fmu_support as support\n    from fmus.maglev_fmu_channels import voltage\n"
+    staged = build.stage_source(text, "maglev_x")
+    assert staged == "import maglev_x_fmu_support as support\n    from maglev_x_fmu_channels import voltage\n"
     for bad in ("import fmus.maglev_fmu_support\n", "from fmus import maglev_fmu_support\n", "import fmus.build as b\n"):
         with pytest.raises(ValueError, match="cannot import the project"):
-            build.stage_source(bad, "maglev_x_fmu_support")
+            build.stage_source(bad, "maglev_x")
 
 
 def test_each_fmu_ships_the_support_module_under_its_own_name(fmus: dict[str, Path]) -> None:
     support = (ROOT / "fmus" / "maglev_fmu_support.py").read_bytes()
     for key, path in fmus.items():
-        name = build.SPECS[key].support_module
+        spec = build.SPECS[key]
+        name = spec.support_module
         with ZipFile(path) as z:
             assert z.read(f"resources/{name}.py") == support
             ours = [n for n in z.namelist() if n.startswith("resources/") and n.endswith(".py") and "/pythonfmu/" not in n]
-            assert len(ours) == 3, ours  # wrapper, model, support
+            assert len(ours) == 2 + len(spec.shared), ours  # wrapper, model, support (and the controllers' channels)
+            if build.CHANNELS in spec.shared:
+                channels = z.read(f"resources/{spec.shared_name(build.CHANNELS)}.py").decode()
+                assert f"import {name} as support" in channels  # the channels use this FMU's support module
             for item in ours:  # none imports the project (an FMU must run without it)
                 tree = ast.parse(z.read(item))
                 imported = [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
@@ -670,7 +674,9 @@ def test_fmus_built_from_different_support_versions_load_in_one_process(fmus: di
     and each imports its own copy (the point of the per-FMU names, pythonfmu issue 228)."""
     patched = tmp_path / "maglev_fmu_support.py"
     patched.write_text((ROOT / "fmus" / "maglev_fmu_support.py").read_text() + '\nVERSION_MARK = "patched"\n')
-    code = "import pathlib, sys; from fmus import build; build.SUPPORT = pathlib.Path(sys.argv[1]); "
+    code = "import dataclasses, pathlib, sys; from fmus import build; "
+    code += "spec = dataclasses.replace(build.SPECS['controller'], shared=(pathlib.Path(sys.argv[1]), build.CHANNELS)); "
+    code += "build.SPECS['controller'] = spec; "
     code += "build.build_fmu('controller', pathlib.Path(sys.argv[2]))"
     subprocess.run([sys.executable, "-c", code, str(patched), str(tmp_path)], check=True, cwd=ROOT, timeout=300)
     script = tmp_path / "two_versions.py"

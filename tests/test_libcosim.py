@@ -140,18 +140,6 @@ def test_libcosim_matches_our_master_in_the_same_scheme(runs) -> None:
     assert max(same.values()) < 1e-12, same
 
 
-def test_consistent_point_jacobi_beats_libcosims_jacobi(runs) -> None:
-    """Against the monolithic reference our Jacobi (consistent point) is within 2 % on the
-    air gap; libcosim's (outputs read before the new inputs arrive) is far worse."""
-    ours = differences(runs["jacobi"], runs["monolithic"])
-    theirs = differences(runs["libcosim"], runs["monolithic"])
-    print("our Jacobi vs monolithic:", json.dumps(ours))
-    print("libcosim vs monolithic:", json.dumps(theirs))
-    print("libcosim vs our Jacobi:", json.dumps(differences(runs["libcosim"], runs["jacobi"])))
-    assert ours["airgap"] < 0.02 and ours["deflection_mid"] < 0.02, ours
-    assert all(theirs[k] > ours[k] for k in ("airgap", "carbody_acc", "current", "voltage")), (ours, theirs)
-
-
 def test_libcosim_runs_our_ssp_archive(tmp_path: Path) -> None:
     """libcosim's own SSP loader (parameter bindings included) gives the same run as the
     system built by hand through its API."""

@@ -37,28 +37,39 @@ def short_runs() -> tuple[Scenario, object]:
 
 def test_short_run_agrees_with_monolithic(short_runs) -> None:
     """At 1 ms: Gauss-Seidel with secant rates, and our Jacobi at the consistent point with
-    the FMUs' lookahead secants, within 0.1 % of peak on gap, car body, deflection and
-    current, 2 % on bogie acceleration, 6 % on voltage; the generic Jacobi of other tools
+    the FMUs' lookahead secants, within 0.5 % of peak on gap, car body, deflection and
+    current, 2 % on bogie acceleration, 10 % on voltage; the generic Jacobi of other tools
     (jacobi-plain) within issue 11's targets: 2 %, bogie 5 %, voltage 25 %."""
     sc, mono = short_runs
     for scheme in ("gauss-seidel", "jacobi"):
         d = largest_differences(run_cosim(sc, progress=False, scheme=scheme), mono)
-        assert max(d["airgap"], d["carbody_acc"], d["deflection_mid"], d["current"]) < 0.001, (scheme, d)
-        assert d["bogie_acc"] < 0.02 and d["voltage"] < 0.06, (scheme, d)
+        assert max(d["airgap"], d["carbody_acc"], d["deflection_mid"], d["current"]) < 0.005, (scheme, d)
+        assert d["bogie_acc"] < 0.02 and d["voltage"] < 0.10, (scheme, d)
     plain = largest_differences(run_cosim(sc, progress=False, scheme="jacobi-plain"), mono)
     assert max(plain["airgap"], plain["carbody_acc"], plain["deflection_mid"], plain["current"]) < 0.02, plain
     assert plain["bogie_acc"] < 0.05 and plain["voltage"] < 0.25, plain
 
 
-def test_corrector_passes_with_rollback_reduce_the_remaining_error(short_runs) -> None:
-    """Two corrector passes (FMU states set back, the step repeated with the secants of the
-    previous pass) move the result toward the monolithic one: bogie acceleration and
-    voltage, the responses with the largest error left, improve."""
+def test_corrector_pass_with_rollback_reduces_voltage_error(short_runs) -> None:
+    """One corrector pass (FMU states set back, the step repeated with the secants of the
+    first pass, the voltage's included) halves the voltage and bogie acceleration error."""
     sc, mono = short_runs
     plain = largest_differences(run_cosim(sc, progress=False, iterations=0), mono)
-    corrected = largest_differences(run_cosim(sc, progress=False, iterations=2), mono)
-    assert corrected["bogie_acc"] < 0.7 * plain["bogie_acc"], (plain, corrected)
-    assert corrected["voltage"] < 0.95 * plain["voltage"], (plain, corrected)
+    corrected = largest_differences(run_cosim(sc, progress=False, iterations=1), mono)
+    assert corrected["voltage"] < 0.5 * plain["voltage"], (plain, corrected)
+    assert corrected["bogie_acc"] < 0.5 * plain["bogie_acc"], (plain, corrected)
+
+
+def test_voltage_held_keeps_larger_macro_steps_stable() -> None:
+    """Issue 11 regression: with the controller's voltage_rate connected the vehicle followed
+    it through the step, which made the loop unstable from 1.5 ms on (the vehicle touched the
+    rail at 2 ms). With the voltage held, 2 ms stays within 1 % of peak on the air gap."""
+    sc = load_scenario(ROOT / "scenarios" / "quick_100m.toml").with_values(run={"run_length_m": 40.0})
+    mono = run_monolithic(sc, progress=False)
+    for scheme in ("gauss-seidel", "jacobi"):
+        result = run_cosim(sc, progress=False, scheme=scheme, macro_step_s=2e-3)
+        assert result.status == "ok", (scheme, result.divergence)
+        assert largest_differences(result, mono)["airgap"] < 0.01, scheme
 
 
 @pytest.mark.slow

@@ -3,13 +3,13 @@
 A thin shell over ``maglev_controller_model``: the state-space matrices live there, and
 everything the two controller FMUs share (8 channels stepped exactly for measurements linear
 in time, ``acc + acc_rate*tau``, ``gap + gap_rate*tau``, with the step matrices cached per
-step size) in ``support.ChannelController``. The voltage has direct feedthrough from the
+step size) in ``channels.ChannelController`` (``fmus/maglev_fmu_channels.py``). The voltage has direct feedthrough from the
 acceleration only (D = [k1, 0]). Variables: docs/interface.md.
 
 The model module is imported from this file's own folder (``resources/`` inside the FMU),
-under a module name that no other maglev FMU uses (pythonfmu issue 228); so is the support
-module, which fmus/build.py ships as ``maglev_controller_fmu_support`` (the import below is
-rewritten in the staged copy).
+under a module name that no other maglev FMU uses (pythonfmu issue 228); so are the support
+and channels modules, which fmus/build.py ships as ``maglev_controller_fmu_support`` and
+``maglev_controller_fmu_channels`` (the imports below are rewritten in the staged copy).
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import fmus.maglev_fmu_channels as channels  # noqa: E402 - in the FMU: maglev_controller_fmu_channels (fmus/build.py)
 import fmus.maglev_fmu_support as support  # noqa: E402 - in the FMU: maglev_controller_fmu_support (fmus/build.py)
 
 support.handle_rerun(globals(), locals())  # pythonfmu runs this file again at every instantiation
@@ -33,7 +34,7 @@ PARAM_TEXT = {
 }
 
 
-class MaglevController(support.ChannelController):
+class MaglevController(channels.ChannelController):
     """Eight UTM-01 channels: measured (acc, gap) of each circuit in, voltage deviation out."""
 
     description = "UTM-01 levitation controller, one channel per magnet circuit (MODEL.md, Table 1)"

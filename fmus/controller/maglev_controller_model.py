@@ -19,17 +19,17 @@ from typing import NamedTuple
 import numpy as np
 
 # Channel algebra shared with the PID controller (re-exported; fmus/build.py renames the module).
-from fmus.maglev_fmu_support import (  # noqa: F401
+from fmus.maglev_fmu_channels import (  # noqa: F401
     Discretised,
     StateSpace,
     advance,
     channel_parameter_problems,
     derivatives,
     discretise,
-    jit,
     measurements,
     voltage,
 )
+from fmus.maglev_fmu_support import jit
 
 N_CHANNELS = 8
 N_ESTIMATOR = 5

@@ -19,6 +19,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import fmus.maglev_fmu_channels as channels  # noqa: E402 - in the FMU: maglev_pid_controller_fmu_channels (fmus/build.py)
 import fmus.maglev_fmu_support as support  # noqa: E402 - in the FMU: maglev_pid_controller_fmu_support (fmus/build.py)
 
 support.handle_rerun(globals(), locals())  # pythonfmu runs this file again at every instantiation
@@ -36,7 +37,7 @@ PARAM_TEXT = {
 }
 
 
-class MaglevPidController(support.ChannelController):
+class MaglevPidController(channels.ChannelController):
     """Eight PID channels: measured (acc, gap) of each circuit in, voltage deviation out."""
 
     description = "PID levitation controller (gap, gap rate, acceleration, gap integral), one channel per circuit"

@@ -15,8 +15,8 @@ more current and more pull. As a linear state-space system per channel, y = (a, 
     D = [ka, kp + kd / Tf]  (direct feedthrough of acceleration and gap).
 
 The channel algebra shared with UTM-01 (``StateSpace``, ``measurements``, ``voltage``,
-``derivatives``, the exact ``discretise`` / ``advance``) and the parameter check live in the
-support module ``fmus/maglev_fmu_support.py``; it ships inside the FMU with this module,
+``derivatives``, the exact ``discretise`` / ``advance``) and the parameter check live in
+``fmus/maglev_fmu_channels.py``; it ships inside the FMU with this module,
 under names no other FMU uses (pythonfmu issue 228; fmus/build.py renames the import).
 """
 
@@ -27,7 +27,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 # The channel algebra is shared with UTM-01 (the FMU steps with support.discretise / advance).
-from fmus.maglev_fmu_support import StateSpace, channel_parameter_problems, derivatives, measurements, voltage  # noqa: F401
+from fmus.maglev_fmu_channels import StateSpace, channel_parameter_problems, derivatives, measurements, voltage  # noqa: F401
 
 N_CHANNELS = 8
 N_STATES = 2  # filtered gap x_f [m], gap integral x_i [m.s]
