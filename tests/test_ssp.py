@@ -2,27 +2,27 @@
 
 fmpy 0.3.32's ``simulate_ssp`` is a plain fixed-step Jacobi master: every FMU steps with
 the inputs it has, then all outputs are read and passed on. It is compared, to rounding,
-with our FMU layer running that same exchange rule (:func:`run_outputs_after_step`); its
-accuracy against the monolithic engine is checked in tests/test_generic_masters.py.
+with our master running that same exchange rule (``jacobi-plain``), and with the
+monolithic engine against issue 11's targets (the other tools: tests/test_libcosim.py and
+tests/test_generic_masters.py).
 """
 
 from __future__ import annotations
 
-import subprocess
-import sys
+import json
 import zipfile
 from pathlib import Path
 from xml.etree import ElementTree as ET
 
-import numpy as np
 import pytest
 
 from orchestrator.cli import main
+from orchestrator.compare import largest_differences
+from orchestrator.foreign import RECORD, as_run_result, missed_targets, run_in_subprocess
 from orchestrator.scenario import Scenario
 from orchestrator.ssp import NS, export_ssp, run_outputs_after_step
 from orchestrator.system import default_connections, scenario_parameters, system_for_scenario
 
-ROOT = Path(__file__).resolve().parents[1]
 SHORT = {"run": {"run_length_m": 60.0}, "guideway": {"n_spans": 3, "monitor_span": 1}}
 STOP_S, STEP_S = 0.3, 1e-3
 
@@ -87,8 +87,6 @@ def test_archive_fmus_carry_the_scenario_as_their_defaults(archive: Path, tmp_pa
     """Each FMU in the archive has the scenario's values as the start values of its model
     description and, for our FMUs, in resources/start_values.json, which an instance takes
     as its defaults: a host that applies no parameter binding runs the scenario."""
-    import json
-
     from fmpy import read_model_description
 
     params = scenario_parameters(Scenario.from_dict(SHORT))
@@ -110,33 +108,40 @@ def test_archive_fmus_carry_the_scenario_as_their_defaults(archive: Path, tmp_pa
                     assert float(starts[key]) == value, (unit, key)
 
 
-def test_fmpy_runs_the_archive(archive: Path, tmp_path: Path) -> None:
-    """fmpy's simulate_ssp (in its own process: it unloads the FMU libraries) levitates the
-    vehicle and reproduces our FMU layer under the same exchange rule to rounding."""
-    out = tmp_path / "fmpy.npz"
-    code = (
-        "import sys, numpy as np\n"
-        "from orchestrator.ssp import simulate_with_fmpy\n"
-        "np.savez(sys.argv[2], **simulate_with_fmpy(sys.argv[1], float(sys.argv[3]), float(sys.argv[4])))\n"
-    )
-    proc = subprocess.run(
-        [sys.executable, "-c", code, str(archive), str(out), str(STOP_S), str(STEP_S)],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    data = dict(np.load(out))
-    n = int(round(STOP_S / STEP_S))
-    assert data["time"].shape == (n,) and abs(data["time"][-1] - STOP_S) < 1e-9
-    gaps = np.stack([data[f"vehicle.airgap[{k}]"] for k in range(1, 17)], axis=-1)
-    assert np.all(np.isfinite(gaps)) and np.abs(gaps).max() < 0.008  # total gap stays > 0
-    assert np.abs(gaps).max() > 1e-4  # and it did move: the roughness was applied
-    record = {"vehicle": [f"airgap[{k}]" for k in range(1, 17)] + ["carbody_acc"], "controller": ["voltage[1]"]}
-    ours = run_outputs_after_step(system_for_scenario(Scenario.from_dict(SHORT)), n, STEP_S, record)
-    for key in ("vehicle.airgap[16]", "vehicle.carbody_acc", "controller.voltage[1]"):
-        assert np.abs(data[key] - ours[key]).max() <= 1e-9 * np.abs(ours[key]).max(), key
+def test_fmpy_runs_the_archive(quick_case, quick_jacobi_plain) -> None:
+    """fmpy's simulate_ssp on the quick_100m archive with only stop_time and step_size (no
+    parameter set: the archive's FMUs carry the scenario, which is not their default, as
+    their start values) reproduces our master's jacobi-plain to rounding and meets issue
+    11's targets against the monolithic engine."""
+    sc = quick_case.scenario
+    data = run_in_subprocess("fmpy", quick_case.archive, sc.duration_s, STEP_S)
+    assert data["time"].shape == (1200,) and abs(data["time"][-1] - sc.duration_s) < 1e-9
+    result = as_run_result(data, sc, "fmpy")
+    same = largest_differences(result, quick_jacobi_plain)
+    diff = largest_differences(result, quick_case.monolithic)
+    print("fmpy vs our jacobi-plain:", json.dumps(same), "\nfmpy vs monolithic:", json.dumps(diff))
+    assert max(same.values()) < 1e-9, same
+    assert not missed_targets(diff), diff
+
+
+@pytest.mark.slow
+def test_fmpy_meets_the_targets_on_fig7(fig7_case) -> None:
+    sc = fig7_case.scenario
+    result = as_run_result(run_in_subprocess("fmpy", fig7_case.archive, sc.duration_s, STEP_S), sc, "fmpy")
+    diff = largest_differences(result, fig7_case.monolithic)
+    print("fmpy vs monolithic, Fig. 7:", json.dumps(diff))
+    assert len(result.time) == 9000 and not missed_targets(diff), diff
+
+
+def test_outputs_after_step_recording_is_the_masters_jacobi_plain(quick_jacobi_plain) -> None:
+    """run_outputs_after_step (the generic masters' rule, recorded output by output, with
+    k h or libcosim's integer-nanosecond times) is what the master's jacobi-plain samples."""
+    sc = quick_jacobi_plain.scenario
+    record = {u: names for u, names in RECORD.items()}
+    for integer_ns in (False, True):
+        data = run_outputs_after_step(system_for_scenario(sc), 1200, STEP_S, record, integer_ns_clock=integer_ns)
+        diff = largest_differences(as_run_result(data, sc, "after-step"), quick_jacobi_plain)
+        assert max(diff.values()) < 1e-12, (integer_ns, diff)
 
 
 def test_export_ssp_command(tmp_path: Path, capsys) -> None:
