@@ -9,8 +9,8 @@ returns ``{"time": t, "unit.var": values}`` for ``t = h .. n h``. The masters (:
   built (their defaults are the Fig. 7 case), the archive's parameter values set with
   libcosim's initial-value calls, the archive's connections;
 - ``fmpy``: fmpy's SSP master, ``simulate_ssp(archive, stop_time=..., step_size=...)``, nothing else;
-- ``ecos``: ecospy's SSP loader (``EcosSimulation(ssp_path=..., step_size=...)``), ``init()``
-  with no parameter set (ecos applies none unless one is named: :func:`run_ecos`);
+- ``ecos``: ecospy's SSP loader (``EcosSimulation(ssp_path=..., step_size=...)``),
+  ``init(parameter_set="scenario")`` (ecos applies no binding unless a set is named: :func:`run_ecos`);
 - ``cofmupy``: cofmupy's Coordinator, Jacobi (its default), on the archive's FMUs and
   connections with no initialization values (it sets and reads Real variables only);
 - ``cofmupy-gauss-seidel``: the same in Gauss-Seidel, the units stepped guideway, vehicle,
@@ -156,12 +156,12 @@ def read_archive(ssp: Path | str, into: Path | str | None = None) -> dict[str, A
 
 # --- the masters ------------------------------------------------------------------------------------
 def run_ecos(ssp: Path | str, stop_time_s: float, step_s: float) -> dict[str, np.ndarray]:
-    """ecospy (the ecos engine): its SSP loader, ``init()`` with no parameter set, ``step()``.
+    """ecospy (the ecos engine): its SSP loader, ``init(parameter_set="scenario")``, ``step()``.
 
-    ecos keeps each ``ssv:ParameterSet`` of the archive as a set named by its ``name``
-    (ours: ``vehicle_parameters``, ``guideway_parameters``, ``controller_parameters``) and
-    applies none unless ``init`` names one, and then only that one: the run takes the FMUs'
-    start values, which the archive sets to the scenario's values. Its fixed-step algorithm
+    ecos gathers the ``ssv:ParameterSet`` s of all components by their ``name`` and applies
+    none unless ``init`` names one, and then only the sets of that name: the archive names
+    every component's set ``scenario`` (``orchestrator.ssp.PARAMETER_SET``). Without it the
+    run takes the FMUs' start values, which the archive sets to the same values. Its fixed-step algorithm
     steps every FMU (inputs set, ``doStep``, outputs read), transfers the connections, then
     sets the inputs and reads the outputs once more: the recorded values are read after the
     new inputs are set. ecos's library needs ``libtbb.so.12``: :func:`load_tbb`.
@@ -175,7 +175,7 @@ def run_ecos(ssp: Path | str, stop_time_s: float, step_s: float) -> dict[str, np
     keys = [(f"{u}.{v}", f"{u}::{v}") for u, names in RECORD.items() for v in names]
     sim = EcosSimulation(ssp_path=str(ssp), step_size=step_s)
     try:
-        if not sim.init():
+        if not sim.init(parameter_set="scenario"):
             raise RuntimeError(f"ecos: init failed: {EcosLib.get_last_error()}")
         for k in range(n):
             sim.step(1)

@@ -40,6 +40,7 @@ NS = {
     "osp": "http://opensimulationplatform.com/SSP/OSPAnnotations",
 }
 FMU_TYPE = "application/x-fmu-sharedlibrary"
+PARAMETER_SET = "scenario"  # the name of the scenario's ssv:ParameterSet in every component
 SSV_TYPES = {"Real": "Real", "Integer": "Integer", "Boolean": "Boolean", "String": "String", "Enumeration": "Integer"}
 
 
@@ -158,7 +159,9 @@ def system_structure(
         if params:
             bindings = ET.SubElement(comp, _q("ssd", "ParameterBindings"))
             values = ET.SubElement(ET.SubElement(bindings, _q("ssd", "ParameterBinding")), _q("ssd", "ParameterValues"))
-            pset = ET.SubElement(values, _q("ssv", "ParameterSet"), version="1.0", name=f"{unit}_parameters")
+            # one name for every component's set: ecos and libcosim gather the sets of all
+            # components by name, and ecos applies only the one named (--parameterSet scenario)
+            pset = ET.SubElement(values, _q("ssv", "ParameterSet"), version="1.0", name=PARAMETER_SET)
             plist = ET.SubElement(pset, _q("ssv", "Parameters"))
             for key, value in params.items():
                 variable = fmu.variables.get(key)

@@ -8,8 +8,8 @@ deflection and current within 2 % of the monolithic run's peak, bogie accelerati
 voltage 25 %. quick_100m is not the FMUs' default system (5 spans, span 2 monitored instead
 of 30 and 15): a host that ran the defaults would miss the deflection by 100 %.
 
-- ecos applies none of the archive's parameter sets unless ``init`` names one (and then
-  only that one): it runs on the start values the archive packs into the FMUs.
+- ecos applies the archive's parameter sets of the name ``init`` gives, here ``scenario``
+  (the name of every component's set); the FMUs' start values are the same values.
 - cofmupy handles Real variables only: the run counts every non-Real get/set (none allowed).
   It cannot share the project's environment (it pins fmpy 0.3.20, pythonfmu 0.6.3): its own
   is made once under ~/.cache/maglev-cosim (about 50 s; ``MAGLEV_COFMUPY_PYTHON`` names

@@ -20,7 +20,7 @@ from orchestrator.cli import main
 from orchestrator.compare import largest_differences
 from orchestrator.foreign import RECORD, as_run_result, missed_targets, run_in_subprocess
 from orchestrator.scenario import Scenario
-from orchestrator.ssp import NS, export_ssp, run_outputs_after_step
+from orchestrator.ssp import NS, PARAMETER_SET, export_ssp, run_outputs_after_step
 from orchestrator.system import default_connections, scenario_parameters, system_for_scenario
 
 SHORT = {"run": {"run_length_m": 60.0}, "guideway": {"n_spans": 3, "monitor_span": 1}}
@@ -76,6 +76,8 @@ def test_archive_structure(archive: Path) -> None:
     force = comps["vehicle"].find("ssd:Connectors/ssd:Connector[@name='force[1]']/ssc:Real", NS)
     assert force.get("unit") == "N"
     params = scenario_parameters(Scenario.from_dict(SHORT))
+    # one set name in every component: ecos applies the sets of one name (--parameterSet scenario)
+    assert {p.get("name") for p in root.iterfind(".//ssv:ParameterSet", NS)} == {PARAMETER_SET}
     n_values = len(root.findall(".//ssv:Parameter", NS))
     assert n_values == sum(len(p) for p in params.values())
     experiment = root.find("ssd:DefaultExperiment", NS)
