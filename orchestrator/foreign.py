@@ -7,7 +7,7 @@ returns ``{"time": t, "unit.var": values}`` for ``t = h .. n h``. The masters (:
 - ``libcosim``: the OSP engine (libcosimpy), its own SSP loader (``from_ssp_file``);
 - ``libcosim-api``: the same engine with the system built through its API: our FMUs as
   built (their defaults are the Fig. 7 case), the archive's parameter values set with
-  libcosim's initial-value calls, the archive's connections;
+  libcosim's initial-value calls, the same connections (``orchestrator.ssp.links``);
 - ``fmpy``: fmpy's SSP master, ``simulate_ssp(archive, stop_time=..., step_size=...)``, nothing else;
 - ``ecos``: ecospy's SSP loader (``EcosSimulation(ssp_path=..., step_size=...)``),
   ``init(parameter_set="scenario")`` (ecos applies no binding unless a set is named: :func:`run_ecos`);
@@ -389,7 +389,7 @@ def cofmupy_python(folder: Path | str | None = None) -> Path:
 
     ``$MAGLEV_COFMUPY_PYTHON`` names one to use instead. Otherwise the environment is
     ``folder`` (default ``~/.cache/maglev-cosim/cofmupy-1.0.0``), made there once: about
-    40 s (measured with and without pip's cache), ~1 GB on disk. It has no numba: the FMUs
+    50 s (measured; pip's download is ~40 s of it with or without its cache), ~1 GB on disk. It has no numba: the FMUs
     run their kernels as plain numpy there (docs/interface.md), which also checks that path.
     """
     if os.environ.get("MAGLEV_COFMUPY_PYTHON"):
