@@ -12,8 +12,9 @@ how outputs connect to inputs by variable name. The master
 3. steps all units with one of two schemes:
 
    * ``jacobi``: every unit steps from the same consistent point, with the inputs it got
-     there (and the rates exchanged with them: the vehicle extrapolates the surface with
-     ``wdot``, the guideway the force with ``force_rate``);
+     there and the rates exchanged with them (the FMUs' rate outputs, secants of their
+     lookahead over the step: the vehicle follows the surface's, the guideway the force's,
+     the controller the measurements'); the voltage is held;
    * ``gauss-seidel``: the units step one after the other (guideway, vehicle, controller);
      a unit that steps after its source receives, for every input that has a rate input,
      the secant rate ``(u(t+h) - u(t)) / h`` of its source's new output, so it follows the
@@ -22,8 +23,9 @@ how outputs connect to inputs by variable name. The master
    * ``jacobi-plain``: Jacobi as generic fixed-step masters do it (fmpy's SSP simulator,
      libcosim): after the step every output is read at once and only then written to the
      inputs, so outputs with direct feedthrough (the vehicle's ``acc``, ``gap`` and forces
-     depend on the surface) are passed on as computed from the *previous* inputs. Kept to
-     compare with those tools; it is far less accurate here (docs/own_controller.md).
+     depend on the surface) come from inputs set before the step; our FMUs evaluate them with
+     those inputs extrapolated to the end of the step, and the guideway's previews carry the
+     surface a step further (docs/interface.md). Kept to check the other tools against.
 
    Optionally ``iterations`` corrector passes roll every unit back to ``t`` (FMU state
    get/set) and repeat the step with the secant rates of *all* coupling signals from the
@@ -82,9 +84,9 @@ class CoSimulation:
             self.free()
             raise
         if scheme == "gauss-seidel":
-            # The pass replaces every rate but the first unit's inputs (force_rate) and the
-            # vehicle's voltage_rate by secants of the sources' new outputs: the derivatives
-            # now serve as well as the secants of a lookahead, at a fraction of the cost.
+            # The pass replaces every rate but the first unit's inputs (force_rate) by secants of
+            # the sources' new outputs: the derivatives now serve as well as the secants of a
+            # lookahead, at a fraction of the cost.
             for unit in self.units.values():
                 v = unit.variables.get("rate_outputs")
                 if v is not None and v.causality == "parameter" and "rate_outputs" not in unit.parameters:
