@@ -51,11 +51,19 @@ def _with_options(
     macro_step_s: float | None = None,
     iterations: int | None = None,
     controller_fmu: str | None = None,
+    controller_parameters: dict[str, Any] | None = None,
 ) -> Scenario:
-    """``scenario`` with the given run and co-simulation options (validated like its keys)."""
+    """``scenario`` with the given run, co-simulation and controller options (validated like
+    its keys; ``controller_parameters`` are merged name by name into the scenario's)."""
     if em_model is not None:
         scenario = scenario.with_values(run={"em_model": em_model})
-    cosim = {"scheme": scheme, "macro_step_s": macro_step_s, "iterations": iterations, "controller_fmu": controller_fmu}
+    cosim = {
+        "scheme": scheme,
+        "macro_step_s": macro_step_s,
+        "iterations": iterations,
+        "controller_fmu": controller_fmu,
+        "controller_parameters": controller_parameters,
+    }
     cosim = {k: v for k, v in cosim.items() if v is not None}
     return scenario.with_values(cosim=cosim) if cosim else scenario
 
@@ -86,26 +94,37 @@ def run(
     macro_step_s: float | None = None,
     iterations: int | None = None,
     controller_fmu: str | None = None,
+    controller_parameters: dict[str, Any] | None = None,
     progress: bool | None = None,
 ) -> RunResult:
     """Run a scenario and return its :class:`RunResult` (``.summary``, ``.to_dataframe()``,
     ``.plot()``, ``.save(dir)``).
 
     ``engine``: ``"cosim"`` (the three FMUs, the default), ``"monolithic"`` (RK4 on one state
-    vector) or ``"monolithic-adaptive"`` (DOP853). The co-simulation options override the
-    scenario's ``[cosim]`` keys of the same names; ``em_model`` its ``[run] em_model``.
+    vector) or ``"monolithic-adaptive"`` (DOP853). The co-simulation options (``scheme``,
+    ``macro_step_s``, ``iterations``; refused for another engine) override the scenario's
+    ``[cosim]`` keys of the same names; ``em_model`` its ``[run] em_model``. The controller:
+    ``controller_fmu`` (``"pid"``, or the path of an FMU, which only the co-simulation runs)
+    and ``controller_parameters`` (``{"k1": 40.0}``, merged into ``[cosim.controller_parameters]``).
     ``progress``: a progress bar (default: on a terminal). A run that diverges or is stopped
     with Ctrl-C returns what was computed (``result.status``); bad input raises ScenarioError.
     """
-    options = {"scheme": scheme, "macro_step_s": macro_step_s, "iterations": iterations, "controller_fmu": controller_fmu}
+    options = {"scheme": scheme, "macro_step_s": macro_step_s, "iterations": iterations}
     name = _engine(engine, options)
-    scenario = _with_options(_scenario(scenario_or_path), em_model, **options)
+    scenario = _with_options(
+        _scenario(scenario_or_path),
+        em_model,
+        **options,
+        controller_fmu=controller_fmu,
+        controller_parameters=controller_parameters,
+    )
     return _engines.run(scenario, name, progress=progress)
 
 
 def _label(result: RunResult) -> str:
-    controller = result.scenario.values["cosim"]["controller_fmu"]
-    return result.engine + (f" ({controller} controller)" if controller and result.engine.startswith("cosim") else "")
+    from orchestrator.controllers.choice import title
+
+    return f"{result.engine} ({title(result.scenario)})"
 
 
 def compare(

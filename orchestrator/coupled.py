@@ -3,13 +3,17 @@
 This wires the three unit modules together (it adds no equation of its own) for the
 monolithic reference engine. State vector layout (``StateLayout``)::
 
-    [ vehicle (28): q(10), qdot(10), di(8) | controller (40): 8 x 5 | girder q | girder qdot ]
+    [ vehicle (28): q(10), qdot(10), di(8) | controller: 8 channels x n | girder q | girder qdot ]
 
-For one span with 5 modes that is 78 states, as in the paper (Sec. 2.6).
+with n = 5 estimator states per channel for UTM-01 (40 in all; for one span with 5 modes
+that is 78 states, as in the paper, Sec. 2.6) and n = 2 for the PID controller. The
+controller is the scenario's (orchestrator/controllers/choice.py): UTM-01's or the PID's
+model module, the same equations as its FMU.
 
 Evaluation order inside one right-hand side (there is no algebraic loop):
 guideway surface -> vehicle forces and accelerations -> controller voltage
-(direct feedthrough of the measured acceleration) -> current rates and modal loads.
+(direct feedthrough of the measured acceleration, for the PID also of the gap) -> current
+rates and modal loads.
 """
 
 from __future__ import annotations
@@ -18,10 +22,11 @@ from typing import NamedTuple
 
 import numpy as np
 
-from fmus.controller import maglev_controller_model as ctl
+from fmus.controller import maglev_controller_model as ctl  # the channel algebra (fuse) is any controller's
 from fmus.guideway import maglev_guideway_model as gw
 from fmus.maglev_fmu_support import jit
 from fmus.vehicle import maglev_vehicle_model as veh
+from orchestrator.controllers.choice import state_space as controller_state_space
 from orchestrator.scenario import Scenario
 
 
@@ -86,10 +91,12 @@ def coupled_rates(
     where its q block starts and its size, and ``2 xi omega``, ``omega^2`` of the active
     modes ``index`` (positions in the q block); ``phi``, ``dphi`` (24, len(index)) their
     shapes at the 16 magnets then 8 sensors, ``zr``, ``dzr`` (24,) the irregularity there.
-    ``vehicle``: ``FastVehicle.kernel``; ``controller``: ``tuple(ctl.fuse(...))``.
+    ``vehicle``: ``FastVehicle.kernel``; ``controller``: ``tuple(ctl.fuse(...))`` of the
+    scenario's controller (its states per channel are the rows of the fused matrix).
     """
     has_modes, g0, n_g, damping, stiffness = girder
-    n_mag, nv, nc = veh.N_MAGNETS, veh.STATE_SIZE, ctl.STATE_SIZE
+    n_est = controller[0].shape[0]
+    n_mag, nv, nc = veh.N_MAGNETS, veh.STATE_SIZE, ctl.N_CHANNELS * n_est
     yv = y[:nv]
     if has_modes:
         qa = y[g0 + index]
@@ -98,12 +105,12 @@ def coupled_rates(
     else:
         w, wdot = zr.copy(), speed_m_s * dzr
     acc, force, dz, gap, gap_rate = veh.response_kernel(yv, w[:n_mag], w[n_mag:], wdot[n_mag:], vehicle)
-    xc = np.ascontiguousarray(y[nv : nv + nc]).reshape((ctl.N_CHANNELS, ctl.N_ESTIMATOR))
+    xc = np.ascontiguousarray(y[nv : nv + nc]).reshape((ctl.N_CHANNELS, n_est))
     both = ctl.rates_and_voltage(xc, acc[veh.N_DOF :], gap, controller)
-    dv = np.ascontiguousarray(both[:, ctl.N_ESTIMATOR])
+    dv = np.ascontiguousarray(both[:, n_est])
     dy[:] = 0.0
     veh.derivatives_kernel(yv, acc, gap, gap_rate, dv, vehicle, dy[:nv])
-    dy[nv : nv + nc] = np.ascontiguousarray(both[:, : ctl.N_ESTIMATOR]).ravel()
+    dy[nv : nv + nc] = np.ascontiguousarray(both[:, :n_est]).ravel()
     if has_modes:
         load = gw.active_modal_force(np.ascontiguousarray(phi[:n_mag]), force)
         dy[g0 + index] = qda
@@ -155,7 +162,8 @@ class CoupledSystem:
         self.scenario = scenario
         self.vehicle = scenario.vehicle_params()
         self.guideway = scenario.guideway_params()
-        self.controller = ctl.utm01_matrices(scenario.controller_params())
+        self.controller = controller_state_space(scenario)  # UTM-01's or the PID's (a user FMU: refused)
+        self.controller_states = self.controller.A.shape[0]  # per channel
         self.irregularity = scenario.irregularity()
         self.speed_m_s = scenario.speed_m_s
         self.start_x_m = scenario.start_x_m
@@ -164,7 +172,7 @@ class CoupledSystem:
         self._offset_min = float(self._offsets.min())
         self._offsets_rel = self._offsets - self._offset_min
         n_g = int(np.prod(self.guideway.state_shape))
-        nv, nc = veh.STATE_SIZE, ctl.STATE_SIZE
+        nv, nc = veh.STATE_SIZE, ctl.N_CHANNELS * self.controller_states
         self.layout = StateLayout(
             vehicle=slice(0, nv),
             controller=slice(nv, nv + nc),
@@ -287,7 +295,7 @@ class CoupledSystem:
         L = self.layout
         shape = self.guideway.state_shape
         yv = y[L.vehicle]
-        xc = y[L.controller].reshape(ctl.N_CHANNELS, ctl.N_ESTIMATOR)
+        xc = y[L.controller].reshape(ctl.N_CHANNELS, self.controller_states)
         q = y[L.girder_q].reshape(shape)
         qd = y[L.girder_qd].reshape(shape)
 

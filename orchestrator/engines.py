@@ -28,26 +28,41 @@ def default_engine() -> str:
     return "cosim" if "cosim" in available() else "monolithic"
 
 
+def check(scenario: Scenario, engine: str) -> None:
+    """Refuse what ``engine`` cannot do or would ignore: a monolithic engine runs the equations
+    of UTM-01 and the PID only (a user's controller FMU is refused, saying what to run
+    instead) and has no use for the controller FMU's own parameters (``rate_outputs``)."""
+    if engine.startswith("monolithic"):
+        from orchestrator.controllers.choice import require_equations, require_no_fmu_only_parameters
+
+        require_equations(scenario, engine)
+        require_no_fmu_only_parameters(scenario, engine)
+
+
 def run(scenario: Scenario, engine: str | None = None, progress: bool | None = None) -> RunResult:
     """Run ``scenario`` with ``engine`` (default: co-simulation when available)."""
     engines = available()
     name = engine or default_engine()
     if name not in engines:
         raise ScenarioError(f"engine {name!r} is not available; choose one of {sorted(engines)}")
+    check(scenario, name)
     return engines[name](scenario, progress=progress)
 
 
 def describe(scenario: Scenario, engine: str) -> str:
     """What a run of ``scenario`` with ``engine`` computes, for the run banner."""
+    from orchestrator.controllers.choice import given_parameters, title
+
     run = scenario.values["run"]
+    gains = given_parameters(scenario)
+    controller = title(scenario) + (f" ({', '.join(f'{k} = {v}' for k, v in gains.items())})" if gains else "")
     head = f"{scenario.name} ({engine}, {scenario.em_model}): {run['speed_kmh']:g} km/h, {scenario.run_length_m:g} m"
     if engine == "cosim":
         cfg = scenario.values["cosim"]
         h = cfg["macro_step_s"]
         n = max(1, int(round(scenario.duration_s / h)))
         passes = f", {cfg['iterations']} corrector pass{'es' if cfg['iterations'] > 1 else ''}" if cfg["iterations"] else ""
-        controller = f", controller {cfg['controller_fmu']}" if cfg["controller_fmu"] else ""
-        return f"{head}, {n} macro steps of {h * 1e3:g} ms ({cfg['scheme']}{passes}{controller})"
+        return f"{head}, {n} macro steps of {h * 1e3:g} ms ({cfg['scheme']}{passes}), controller {controller}"
     if engine == "monolithic-adaptive":
-        return f"{head}, DOP853 with adaptive steps, sampled every {scenario.time_step_s * 1e3:g} ms"
-    return f"{head}, {scenario.n_steps} RK4 steps of {scenario.time_step_s * 1e3:g} ms"
+        return f"{head}, DOP853 with adaptive steps, sampled every {scenario.time_step_s * 1e3:g} ms, controller {controller}"
+    return f"{head}, {scenario.n_steps} RK4 steps of {scenario.time_step_s * 1e3:g} ms, controller {controller}"

@@ -214,6 +214,8 @@ def summarize(result: RunResult) -> dict[str, Any]:
     whole vehicle across that span, fewer than :data:`DAF_MIN_SAMPLES` samples on it, or
     no downward deflection at all.
     """
+    from orchestrator.controllers.choice import label as controller_label
+
     sc = result.scenario
     n_valid = valid_samples(result)
     ch = {k: v[:n_valid] for k, v in result.channels.items()}
@@ -223,6 +225,7 @@ def summarize(result: RunResult) -> dict[str, Any]:
         "scenario": sc.name,
         "status": result.status,
         "engine": result.engine,
+        "controller": controller_label(sc),
         "em_model": sc.em_model,
         "speed_kmh": sc.values["run"]["speed_kmh"],
         "z0_mm": vp.nominal_gap_m * 1e3,

@@ -1,7 +1,9 @@
 """Scenario files: load, validate, and turn into model parameters.
 
 A scenario is a TOML file with the sections ``[run]``, ``[vehicle]``, ``[guideway]``,
-``[irregularity]`` and, for the co-simulation engine, ``[cosim]``. Every key is
+``[irregularity]`` and ``[cosim]`` (the co-simulation's settings, and the controller:
+``controller_fmu`` and ``[cosim.controller_parameters]``, which the monolithic engine applies
+too for UTM-01 and the PID; orchestrator/controllers/choice.py). Every key is
 optional and defaults to the paper's Fig. 7 case (Tables 1, 3 and 4). Units are in the
 key names (mm, km/h, s). Unknown keys, wrong types and impossible values are rejected
 with a :class:`ScenarioError` that names the key, the value and what is allowed.
@@ -18,7 +20,6 @@ from typing import Any
 
 import numpy as np
 
-from fmus.controller.maglev_controller_model import ControllerParams
 from fmus.guideway.maglev_guideway_model import (
     DEFLECTION_RATIO_TABLE,
     ROUGHNESS_SCALES,
@@ -116,8 +117,16 @@ SCHEMA: dict[str, dict[str, tuple[type | tuple[type, ...], Any, Check | None, st
             "a path to a controller FMU, relative to the scenario, or 'pid' (the project's PID controller FMU)",
         ),
         "iterations": (int, 0, lambda v: 0 <= v <= 10, "a whole number of corrector passes in 0..10 (0 = none)"),
+        "controller_parameters": (
+            dict,
+            None,
+            lambda v: all(isinstance(k, str) and isinstance(x, (bool, int, float, str)) for k, x in v.items()),
+            "a table of the controller's parameters, name = value (a number, true/false or a string), "
+            "e.g. [cosim.controller_parameters] k1 = 40.0",
+        ),
     },
 }
+NESTED_KEYS = {("cosim", "controller_parameters")}  # tables of their own: merged name by name by with_values
 
 
 def _coerce(section: str, key: str, value: Any) -> Any:
@@ -136,7 +145,7 @@ def _coerce(section: str, key: str, value: Any) -> Any:
         raise ScenarioError(f"{where}: expected {typ.__name__}; allowed: {allowed}")  # type: ignore[union-attr]
     if check is not None and not check(value):
         raise ScenarioError(f"{where}: not allowed; allowed: {allowed}")
-    return value
+    return dict(value) if isinstance(value, dict) else value
 
 
 # keys that describe the same thing another way: giving both is refused, naming both
@@ -223,6 +232,11 @@ class Scenario:
                 raise ScenarioError(f"unknown section [{section}]; allowed sections: {list(SCHEMA)}")
             if not isinstance(table, dict):
                 raise ScenarioError(f"[{section}] must be a dict of keys, got {table!r}")
+            table = dict(table)
+            for key in [k for s, k in NESTED_KEYS if s == section and isinstance(table.get(k), dict)]:
+                # name by name: a sweep of k1 keeps the k2 of its base; a name set to None is dropped
+                merged = {**(data.get(section, {}).get(key) or {}), **table[key]}
+                table[key] = {k: v for k, v in merged.items() if v is not None} or None
             data.setdefault(section, {}).update(table)
         return Scenario.from_dict(data, name=self.name, base_dir=self.base_dir)
 
@@ -239,6 +253,9 @@ class Scenario:
         return f"Scenario({self.name!r}{', ' if args else ''}{args})"
 
     def _check_consistency(self) -> None:
+        from orchestrator.controllers.choice import check_parameters
+
+        check_parameters(self)  # [cosim.controller_parameters] against the controller's parameters
         run, g, irr = self.values["run"], self.values["guideway"], self.values["irregularity"]
         if g["monitor_span"] is not None and g["monitor_span"] > g["n_spans"]:
             raise ScenarioError(f"[guideway] monitor_span = {g['monitor_span']!r}: allowed: a span number in 1..{g['n_spans']}")
@@ -341,8 +358,13 @@ class Scenario:
             )
         return GuidewayParams.from_deflection_ratio(g["deflection_ratio"], **common)
 
-    def controller_params(self) -> ControllerParams:
-        return ControllerParams()
+    def controller_params(self) -> Any:
+        """The parameters of the controller's model (UTM-01's ``ControllerParams`` or the PID's
+        ``PidParams``) with ``[cosim.controller_parameters]``; a ScenarioError for a user's FMU,
+        which has no model here (orchestrator.controllers.choice)."""
+        from orchestrator.controllers.choice import model_values
+
+        return model_values(self)
 
     def irregularity_samples(self) -> tuple[np.ndarray, np.ndarray, float]:
         """``(x [m], z_r [m], scale)`` of the profile (scale includes the KIMM factor)."""

@@ -97,7 +97,9 @@ def default_connections(controller_rates: bool = True) -> list[Connection]:
 
 def scenario_parameters(scenario: Scenario) -> dict[str, dict[str, Any]]:
     """FMU parameter values of each unit for a scenario (names of docs/interface.md)."""
-    vp, gp, cp = scenario.vehicle_params(), scenario.guideway_params(), scenario.controller_params()
+    from orchestrator.controllers.choice import fmu_parameter_values
+
+    vp, gp = scenario.vehicle_params(), scenario.guideway_params()
     irr = scenario.values["irregularity"]
     m = vp.matrices
     # the vehicle integrates with sub-steps no longer than the scenario's time step
@@ -142,32 +144,28 @@ def scenario_parameters(scenario: Scenario) -> dict[str, dict[str, Any]]:
     }
     guideway.update({f"x_magnet_rel[{k + 1}]": float(x) for k, x in enumerate(m.magnet_x_m)})
     guideway.update({f"x_sensor_rel[{c + 1}]": float(x) for c, x in enumerate(m.sensor_x_m)})
-    controller = dict(cp.__dict__)
+    # UTM-01 and the PID: every model parameter; a user's FMU: [cosim.controller_parameters] only
+    controller = fmu_parameter_values(scenario)
     return {"vehicle": vehicle, "guideway": guideway, "controller": controller}
 
 
-BUILT_CONTROLLERS = {"pid": "pid_controller"}  # [cosim] controller_fmu names of our own FMUs (fmus/build.py SPECS)
-
-
 def system_for_scenario(scenario: Scenario, fmu_dir: Path | None = None) -> SystemDescription:
-    """The standard system: our three FMUs (built on first use), or a user's controller
-    FMU named in ``[cosim] controller_fmu`` (its parameters are left at their defaults);
-    ``controller_fmu = "pid"`` names our built PID controller FMU."""
+    """The standard system: our three FMUs (built on first use), with UTM-01, our PID
+    controller FMU (``[cosim] controller_fmu = "pid"``) or a user's controller FMU (a path)
+    as the controller; ``[cosim.controller_parameters]`` are set on it (a user's FMU keeps
+    its start values for the rest)."""
     from fmus.build import CORE_FMUS, ensure_fmus
+    from orchestrator.controllers.choice import builtin_model, check_parameters, user_fmu_path
 
-    user_controller = scenario.values["cosim"]["controller_fmu"]
-    built = (*CORE_FMUS, BUILT_CONTROLLERS[user_controller]) if user_controller in BUILT_CONTROLLERS else CORE_FMUS
+    model = builtin_model(scenario)
+    built = (*CORE_FMUS, model.fmu_key) if model is not None and model.fmu_key not in CORE_FMUS else CORE_FMUS
     paths = ensure_fmus(fmu_dir, built)
+    controller_path = paths[model.fmu_key] if model is not None else user_fmu_path(scenario)
+    if not controller_path.is_file():
+        given = scenario.values["cosim"]["controller_fmu"]
+        raise CosimError(f"[cosim] controller_fmu = {given!r}: no such FMU file ({controller_path})")
+    check_parameters(scenario)  # a user's FMU that did not exist when the scenario was made
     params = scenario_parameters(scenario)
-    controller_path = paths["controller"]
-    if user_controller in BUILT_CONTROLLERS:
-        controller_path = paths[BUILT_CONTROLLERS[user_controller]]
-        params["controller"] = {}
-    elif user_controller is not None:
-        controller_path = scenario.resolve(user_controller)
-        if not controller_path.is_file():
-            raise CosimError(f"[cosim] controller_fmu = {user_controller!r}: no such FMU file ({controller_path})")
-        params["controller"] = {}
     units = {
         "guideway": UnitSpec(paths["guideway"], params["guideway"]),
         "vehicle": UnitSpec(paths["vehicle"], params["vehicle"]),

@@ -12,10 +12,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from orchestrator.scenario import SCHEMA, Scenario, ScenarioError, load_scenario, read_toml
+from orchestrator.scenario import NESTED_KEYS, SCHEMA, Scenario, ScenarioError, load_scenario, read_toml
 
 SWEEP_KEYS = {"description", "base", "engine", "keep_timeseries", "scenario", "grid", "zip", "bisect"}
-NOT_IN_FINGERPRINT = {("run", "allow_beyond_guideway"): False}  # (section, key): default
+# (section, key): default; keys added later, at their default out of the fingerprint (earlier results stay valid)
+NOT_IN_FINGERPRINT = {("run", "allow_beyond_guideway"): False}
+COSIM_ONLY_KEYS = ("scheme", "macro_step_s", "iterations")  # [cosim] keys that only the co-simulation uses
 
 
 @dataclass(frozen=True)
@@ -59,8 +61,8 @@ class RunSpec:
     @property
     def fingerprint(self) -> str:
         """Hash of what determines the result: the scenario values, engine, kept outputs
-        (not the keys of :data:`NOT_IN_FINGERPRINT` at their default, which only decide
-        whether a run is allowed: adding them kept earlier results valid)."""
+        (not the keys of :data:`NOT_IN_FINGERPRINT` at their default, which were added later
+        with a default that changes nothing: adding them kept earlier results valid)."""
         values = {s: dict(t) if isinstance(t, dict) else t for s, t in self.scenario_values.items()}
         for (section, key), default in NOT_IN_FINGERPRINT.items():
             if values.get(section, {}).get(key, default) == default:
@@ -80,14 +82,20 @@ class RunSpec:
         return int(length / speed / float(run.get("time_step_s", 0.001)))
 
 
-def split_key(key: str, where: str) -> tuple[str, str]:
-    """``"run.speed_kmh"`` -> ``("run", "speed_kmh")``, or a ScenarioError naming ``key``."""
+def split_key(key: str, where: str) -> tuple[str, str] | tuple[str, str, str]:
+    """``"run.speed_kmh"`` -> ``("run", "speed_kmh")``; a name in a table of its own
+    (``NESTED_KEYS``): ``"cosim.controller_parameters.k1"`` -> ``("cosim", "controller_parameters",
+    "k1")``; or a ScenarioError naming ``key``."""
     parts = key.split(".")
-    if len(parts) != 2 or parts[0] not in SCHEMA:
+    if len(parts) not in (2, 3) or parts[0] not in SCHEMA:
         raise ScenarioError(f"{where} key {key!r}: expected 'section.key' with a section in {list(SCHEMA)}")
     if parts[1] not in SCHEMA[parts[0]]:
         raise ScenarioError(f"{where} key {key!r}: unknown key {parts[1]!r} in [{parts[0]}]; allowed: {list(SCHEMA[parts[0]])}")
-    return parts[0], parts[1]
+    nested = (parts[0], parts[1]) in NESTED_KEYS
+    if nested != (len(parts) == 3) or (nested and not parts[2]):
+        expected = f"'{parts[0]}.{parts[1]}.<name>'" if nested else f"'{parts[0]}.{parts[1]}'"
+        raise ScenarioError(f"{where} key {key!r}: expected {expected}")
+    return tuple(parts)  # type: ignore[return-value]
 
 
 def _values_list(key: str, values: Any, where: str) -> list[Any]:
@@ -209,11 +217,15 @@ def grid_points(axes: Iterable[Axis]) -> Iterator[dict[str, Any]]:
 
 
 def sections_of(parameters: dict[str, Any]) -> dict[str, dict[str, Any]]:
-    """``{"run.speed_kmh": 300}`` -> ``{"run": {"speed_kmh": 300}}``."""
+    """``{"run.speed_kmh": 300}`` -> ``{"run": {"speed_kmh": 300}}`` (and a controller parameter
+    ``"cosim.controller_parameters.k1"`` into ``{"cosim": {"controller_parameters": {"k1": ...}}}``)."""
     sections: dict[str, dict[str, Any]] = {}
     for key, value in parameters.items():
-        section, name = split_key(key, "sweep")
-        sections.setdefault(section, {})[name] = value
+        section, name, *inner = split_key(key, "sweep")
+        if inner:  # "cosim.controller_parameters.k1" -> {"cosim": {"controller_parameters": {"k1": v}}}
+            sections.setdefault(section, {}).setdefault(name, {})[inner[0]] = value
+        else:
+            sections.setdefault(section, {})[name] = value
     return sections
 
 
@@ -221,9 +233,12 @@ def make_spec(
     base: Scenario, parameters: dict[str, Any], engine: str, keep_timeseries: bool, run_id: str | None = None
 ) -> RunSpec:
     """The validated run of ``base`` with ``parameters``; a ScenarioError names the run."""
+    from orchestrator.engines import check
+
     run_id = run_id or run_id_of(parameters)
     try:
         scenario = base.with_values(**sections_of(parameters))
+        check(scenario, engine)  # e.g. a user's controller FMU for the monolithic engine
     except ScenarioError as exc:
         values = ", ".join(f"{k} = {v!r}" for k, v in parameters.items())
         raise ScenarioError(f"sweep {base.name!r}, run {run_id} ({values}): {exc}") from None
@@ -231,7 +246,15 @@ def make_spec(
 
 
 def expand_runs(sweep: Sweep, engine: str) -> list[RunSpec]:
-    """All runs of ``sweep`` with ``engine``, each validated."""
+    """All runs of ``sweep`` with ``engine``, each validated. A monolithic engine refuses a
+    grid over a co-simulation setting (every run would be the same)."""
+    if engine.startswith("monolithic"):
+        unused = [k for k in sweep.parameter_keys if k.split(".")[0] == "cosim" and k.split(".")[1] in COSIM_ONLY_KEYS]
+        if unused:
+            raise ScenarioError(
+                f"sweep {sweep.name!r}: {', '.join(unused)}: co-simulation settings; the {engine} engine does not use "
+                "them (every run would be the same); allowed: engine = 'cosim', or no such key on the grid"
+            )
     specs = [make_spec(sweep.base, p, engine, sweep.keep_timeseries) for p in grid_points(sweep.axes)]
     ids = [s.run_id for s in specs]
     if len(set(ids)) != len(ids):
