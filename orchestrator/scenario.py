@@ -77,8 +77,19 @@ SCHEMA: dict[str, dict[str, tuple[type | tuple[type, ...], Any, Check | None, st
     },
     "vehicle": {
         "z0_mm": (float, 8.0, _positive, "a nominal gap > 0 mm"),
-        "i0_a": (float, None, _positive, "a nominal current > 0 A (default: 15.56 A * z0/8 mm)"),
+        "i0_a": (
+            float,
+            None,
+            _positive,
+            "a nominal current > 0 A (default: 15.56 A * z0/8 mm, times sqrt(weight / empty weight) with a payload_kg)",
+        ),
         "resistance_ohm": (float, 0.6, _positive, "a resistance > 0 Ohm"),
+        "payload_kg": (
+            float,
+            0.0,
+            lambda v: 0 <= v <= 100_000,
+            "an added mass in [0, 100000] kg on the car body (passengers, freight), spread like the car body's own mass",
+        ),
     },
     "guideway": {
         "deflection_ratio": (
@@ -332,9 +343,19 @@ class Scenario:
         return "file" if irr["file"] is not None else irr["profile"].lower()
 
     def vehicle_params(self) -> VehicleParams:
+        """The vehicle of Table 3 with this scenario's gap, current, resistance, magnet law and
+        payload. A payload adds to the car body's mass and, with the same radius of gyration, to
+        its pitch inertia. The static magnet force F_m0 follows from equilibrium (MODEL.md), and
+        the default i0 grows with the square root of the weight: the same magnets
+        (``F = K (i/z)^2`` with K fixed) need that current to carry it at the same gap."""
         v = self.values["vehicle"]
-        i0 = v["i0_a"] if v["i0_a"] is not None else NOMINAL_I0_PER_Z0 * v["z0_mm"]
+        empty = VehicleParams()
+        car = empty.car_mass_kg + v["payload_kg"]
+        weight_ratio = (car + 4 * empty.bogie_mass_kg) / (empty.car_mass_kg + 4 * empty.bogie_mass_kg)
+        i0 = v["i0_a"] if v["i0_a"] is not None else NOMINAL_I0_PER_Z0 * v["z0_mm"] * math.sqrt(weight_ratio)
         return VehicleParams(
+            car_mass_kg=car,
+            car_pitch_inertia_kgm2=empty.car_pitch_inertia_kgm2 * car / empty.car_mass_kg,
             nominal_gap_m=v["z0_mm"] * 1e-3,
             nominal_current_a=i0,
             resistance_ohm=v["resistance_ohm"],
