@@ -40,6 +40,12 @@ class Transfer:
     rate_index: list[int]  # index into src_refs of the values that have a rate input ...
     secant_dst_refs: list[int]  # ... and those rate inputs (the secant rates of Gauss-Seidel go there)
     zero_refs: list[int] = field(default_factory=list)  # rate inputs of values whose source has no rate: 0, held
+    # ... the index into src_refs of those values (the master may set a backward secant there instead)
+    zero_index: list[int] = field(default_factory=list)
+    # values whose destination has no rate input (a user's controller without acc_rate/gap_rate):
+    # their index into src_refs and the destination inputs (Gauss-Seidel sets the mean over the step)
+    held_index: list[int] = field(default_factory=list)
+    held_dst_refs: list[int] = field(default_factory=list)
     # further outputs of the source read with the same getReal at a communication point
     # (what the sample needs; set by CoSimulation)
     extra_refs: list[int] = field(default_factory=list)
@@ -108,6 +114,9 @@ def exchange_plan(units: dict[str, FmuUnit], connections: list[Connection]) -> l
                 rate_index=[k for k, _ in with_rate],
                 secant_dst_refs=d.refs([c.rate for _, c in with_rate]),
                 zero_refs=d.refs([c.rate for _, c in with_rate if not c.rate_src]),
+                zero_index=[k for k, c in with_rate if not c.rate_src],
+                held_index=[k for k, c in enumerate(conns) if c.rate is None],
+                held_dst_refs=d.refs([c.dst_var for c in conns if c.rate is None]),
             )
         )
     return plan

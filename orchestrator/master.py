@@ -97,6 +97,7 @@ class CoSimulation:
         self._batches = self._make_batches()
         self._gs_schedule = self._make_gs_schedule()
         self._fresh = False  # True right after exchange(): its values are the current outputs
+        self._previous_point: tuple[dict[int, np.ndarray] | None, float] = (None, 0.0)  # values at t - h, h
         self.t = 0.0
 
     def start(self, t0: float = 0.0) -> None:
@@ -121,9 +122,16 @@ class CoSimulation:
         what each transfer moved."""
         moved, read = {}, {}
         units = self.units
+        previous, h = self._previous_point
         for n, (tr, get_refs, set_refs, n_moved, n_set) in enumerate(self._batches):
             got = read[n] = units[tr.src].get(get_refs)  # values, rates, extras
-            units[tr.dst].set(set_refs, transfer_values(got, n_moved, n_set))
+            values = transfer_values(got, n_moved, n_set)
+            if tr.zero_refs and previous is not None:
+                # a rate input whose source has no rate output (a controller without voltage_rate):
+                # the backward secant of the last two communication points, not 0 (held)
+                values = values.copy()
+                values[n_moved:] = (got[tr.zero_index] - previous[n][tr.zero_index]) / h
+            units[tr.dst].set(set_refs, values)
             moved[n] = got[: len(tr.src_refs)]
         self._last_exchange, self._last_read = moved, read
         self._fresh = True
@@ -145,6 +153,9 @@ class CoSimulation:
                 continue
             rate = (end_values[n] - start_values[n])[tr.rate_index] / h
             self.units[tr.dst].set(tr.secant_dst_refs, rate)
+        for n, tr in enumerate(self.plan):  # inputs without a rate input: the mean over the step
+            if tr.held_dst_refs and n in end_values and (dst is None or tr.dst == dst):
+                self.units[tr.dst].set(tr.held_dst_refs, 0.5 * (end_values[n] + start_values[n])[tr.held_index])
 
     def exchange_after_step(self) -> None:
         """The ``jacobi-plain`` exchange: read every connected output first, then set the
@@ -183,6 +194,7 @@ class CoSimulation:
         communication times ``k h`` instead of a running sum."""
         t = self.t if t is None else t
         start_values = self._last_exchange
+        self._previous_point = (start_values, h)  # for the backward secants of the next exchange
         self._fresh = False
         states = {n: u.get_state() for n, u in self.units.items()} if self.iterations else {}
         failed = self._pass(t, h, start_values, first=True)
@@ -213,7 +225,9 @@ class CoSimulation:
         # A unit takes the whole transfer the exchange will set (values and rates), so that the
         # exchange finds it set already and its outputs read (no call for either).
         got: dict[int, np.ndarray] = {}
-        for name, unit, takes, reads, defer in self._gs_schedule:
+        for name, unit, takes, reads, defer, means in self._gs_schedule:
+            for n, refs, index in means:  # inputs without a rate input: the mean of the source's path
+                unit.set(refs, 0.5 * (start_values[n][index] + got[n][index]))
             if not unit.do_step(t, h):
                 return name
             for n, set_refs, n_moved, n_set in takes:
@@ -227,12 +241,16 @@ class CoSimulation:
                     dst.set(refs, (end - start_values[n])[rate_index] / h)
         return None
 
-    def _make_gs_schedule(self) -> list[tuple[str, FmuUnit, list, list, bool]]:
+    def _make_gs_schedule(self) -> list[tuple[str, FmuUnit, list, list, bool, list]]:
         """Per unit in step order, what the Gauss-Seidel pass does after its step: the inputs
         it takes from units stepped before it (transfer, references), the outputs read for
         the units still to step (transfer, references of the exchange's getReal, how many
-        are the transfer's values, and the secant-rate inputs they feed), and whether the
-        inputs may be deferred (the last unit: the exchange that follows sets them again)."""
+        are the transfer's values, and the secant-rate inputs they feed), whether the
+        inputs may be deferred (the last unit: the exchange that follows sets them again), and
+        the inputs without a rate input that it takes from units stepped before it (transfer,
+        references, index into the values): it steps with the mean of their path over the step,
+        a second-order hold for an FMU that holds its inputs (a user's controller without
+        ``acc_rate``/``gap_rate``; docs/own_controller.md)."""
         order = self.system.step_order
         schedule = []
         for i, name in enumerate(order):
@@ -245,7 +263,12 @@ class CoSimulation:
                     if tr.secant_dst_refs:
                         secant = (self.units[tr.dst], tuple(tr.secant_dst_refs), np.array(tr.rate_index, dtype=np.intp))
                     reads.append((n, get_refs, len(tr.src_refs), secant))
-            schedule.append((name, self.units[name], takes, reads, i == len(order) - 1))
+            means = [
+                (n, tuple(b[0].held_dst_refs), np.array(b[0].held_index, dtype=np.intp))
+                for n, b in enumerate(self._batches)
+                if b[0].dst == name and b[0].src in before and b[0].held_dst_refs
+            ]
+            schedule.append((name, self.units[name], takes, reads, i == len(order) - 1, means))
         return schedule
 
     # sampling --------------------------------------------------------------------------------
