@@ -8,6 +8,10 @@ largest difference relative to the monolithic run's peak.
 
     python bench/bench_controller_coupling.py                  # Fig. 7 case, 750 m, 1 ms
     python bench/bench_controller_coupling.py --length 300 --macro-step 0.001 0.0005 --iterations 0 1
+    python bench/bench_controller_coupling.py --metrics --macro-step 0.001 0.0005 0.00025 --schemes gauss-seidel
+
+With ``--metrics`` it prints instead the scorecard's numbers (orchestrator/controllers/scorecard.py)
+of each run relative to the monolithic run's: what the coupling changes in a scorecard.
 """
 
 from __future__ import annotations
@@ -17,8 +21,17 @@ import time
 
 import maglev
 from orchestrator.controllers.coupling import without_rate_ports
+from orchestrator.controllers.scorecard import run_metrics
 from orchestrator.master import run_cosim
 from orchestrator.system import system_for_scenario
+
+METRICS = ("airgap_dev_peak_mm", "airgap_dev_rms_mm", "sperling_wz", "iso2631_wrms_m_s2", "voltage_dev_max_v", "current_max_a")
+
+
+def metric_differences(reference, run) -> dict[str, float]:
+    """|metric(run) - metric(reference)| / |metric(reference)| of the scorecard's metrics."""
+    a, b = run_metrics(reference), run_metrics(run)
+    return {k: abs(b[k] - a[k]) / abs(a[k]) for k in METRICS}
 
 
 def main() -> None:
@@ -28,14 +41,15 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, nargs="+", default=[0])
     parser.add_argument("--schemes", nargs="+", default=["gauss-seidel", "jacobi"])
     parser.add_argument("--controllers", nargs="+", default=["utm01", "pid"])
+    parser.add_argument("--metrics", action="store_true", help="the scorecard's metrics instead of the time series")
     args = parser.parse_args()
     base = maglev.load(maglev.SCENARIOS / "fig7_kimm02_300kmh.toml")
     if args.length != 750.0:
         base = base.with_values(run={"run_length_m": args.length})
-    keys = ("airgap", "carbody_acc", "bogie_acc", "current", "voltage")
+    keys = METRICS if args.metrics else ("airgap", "carbody_acc", "bogie_acc", "current", "voltage")
     print(
         f"{'controller':10s} {'ports':6s} {'scheme':13s} {'h [ms]':>6s} {'it':>2s} "
-        + " ".join(f"{k:>11s}" for k in keys)
+        + " ".join(f"{k[:11]:>11s}" for k in keys)
         + "  wall [s]"
     )
     for name in args.controllers:
@@ -51,7 +65,7 @@ def main() -> None:
                         t0 = time.perf_counter()
                         run = run_cosim(scenario, scheme=scheme, macro_step_s=h, iterations=iterations, system=system)
                         wall = time.perf_counter() - t0
-                        d = maglev.compare(reference, run).differences
+                        d = metric_differences(reference, run) if args.metrics else maglev.compare(reference, run).differences
                         status = "" if run.status == "ok" else f"  {run.status}"
                         print(
                             f"{name:10s} {ports:6s} {scheme:13s} {h * 1e3:6.3g} {iterations:2d} "

@@ -220,6 +220,29 @@ def _rewrite_model_description(fmu: Path, transform: Any) -> None:
     os.replace(tmp, fmu)
 
 
+def every_input(xml: bytes) -> dict[str, list[str]]:
+    """Output name -> every input name of a model description (what an output without declared
+    dependencies means in FMI 2.0, written out)."""
+    variables = list(ET.fromstring(xml).find("ModelVariables"))
+    inputs = [sv.get("name") for sv in variables if sv.get("causality") == "input"]
+    return {sv.get("name"): list(inputs) for sv in variables if sv.get("causality") == "output"}
+
+
+def finish_fmu(fmu: Path, units: dict[str, str] | None = None, dependencies: dict[str, list[str]] | None = None) -> None:
+    """Make an FMU that pythonfmu built pass ``fmpy validate``: add what pythonfmu leaves out of
+    its modelDescription.xml (the ``units`` of variables, by name, with their definitions; a
+    default experiment; the ModelStructure with the output ``dependencies`` and the
+    InitialUnknowns). ``dependencies``: output name -> the inputs it depends on directly, for
+    every output; None: every output on every input (the conservative declaration). The
+    public form of what :func:`build_fmu` does to our FMUs, for a user's pythonfmu class
+    (``maglev controller build``, orchestrator/controllers/build.py)."""
+
+    def finish(xml: bytes) -> bytes:
+        return finish_model_description(xml, units or {}, every_input(xml) if dependencies is None else dependencies)
+
+    _rewrite_model_description(Path(fmu), finish)
+
+
 # --- building ---------------------------------------------------------------------------------
 def stage_source(text: str, support_module: str) -> str:
     """The staged copy of a wrapper script or model module: its ``import

@@ -14,6 +14,10 @@ same functions)::
 
     table = maglev.sweep({"run.speed_kmh": [100, 200, 300]}, base=scenario)   # one row per run
 
+    fmu = maglev.build_controller("my_controller.py").path    # your own controller (docs/own_controller.md)
+    print(maglev.check_controller(fmu).text())
+    card = maglev.scorecard([fmu], out="results/scorecard")   # against UTM-01 and the PID
+
 Every bad input raises :class:`ScenarioError` with the message the command line prints.
 Result names and units: docs/results.md.
 """
@@ -27,12 +31,15 @@ from maglev.api import (
     RunResult,
     Scenario,
     ScenarioError,
+    build_controller,
     build_fmus,
+    check_controller,
     compare,
     engines,
     export_ssp,
     load,
     run,
+    scorecard,
     stability,
     sweep,
 )
@@ -57,12 +64,15 @@ __all__ = [
     "Scenario",
     "ScenarioError",
     "__version__",
+    "build_controller",
     "build_fmus",
+    "check_controller",
     "compare",
     "engines",
     "export_ssp",
     "load",
     "run",
+    "scorecard",
     "stability",
     "sweep",
 ]

@@ -124,7 +124,8 @@ def run(
 def _label(result: RunResult) -> str:
     from orchestrator.controllers.choice import title
 
-    return f"{result.engine} ({title(result.scenario)})"
+    step = result.extra.get("macro_step_s")
+    return f"{result.engine}{f' {step * 1e3:g} ms' if step else ''} ({title(result.scenario)})"
 
 
 def compare(
@@ -132,7 +133,7 @@ def compare(
     second: RunResult | None = None,
     *,
     labels: tuple[str, str] | list[str] | None = None,
-    reference_engine: str = "monolithic",
+    reference_engine: str | None = None,
     engine: str = "cosim",
     em_model: str | None = None,
     scheme: str | None = None,
@@ -144,18 +145,32 @@ def compare(
     ``.to_dataframe()``, ``.plot()``, ``.save(dir)``).
 
     ``compare(scenario)`` runs ``engine`` (co-simulation, with the co-simulation options)
-    against ``reference_engine`` (monolithic), as ``maglev compare`` does;
-    ``compare(result_a, result_b)`` compares two finished runs, ``result_a`` the reference
-    (e.g. two controllers). ``labels`` name them in the report and the plot.
+    against a reference, as ``maglev compare`` does: ``reference_engine`` (default: the
+    monolithic engine for UTM-01 and the PID; for a user's controller FMU, whose equations
+    only the FMU has, a converged co-simulation: Gauss-Seidel at a quarter of the macro step,
+    checked against the same at half the macro step, ``Comparison.reference_check``; also
+    what ``reference_engine="cosim"`` gives). ``compare(result_a, result_b)`` compares two
+    finished runs, ``result_a`` the reference (e.g. two controllers). ``labels`` name them in
+    the report and the plot.
     """
+    from orchestrator.controllers.choice import builtin_model
+
+    check = None
     if second is None:
         if isinstance(first, RunResult):
             raise ScenarioError("compare(result): give a second RunResult to compare with, or a scenario to run twice")
         options = {"scheme": scheme, "macro_step_s": macro_step_s, "iterations": iterations}
-        _engine(reference_engine, {})
         _engine(engine, options)
         scenario = _with_options(_scenario(first), em_model, **options)
-        reference = _engines.run(scenario, reference_engine, progress=progress)
+        if reference_engine is None:
+            reference_engine = "monolithic" if builtin_model(scenario) is not None else "cosim"
+        _engine(reference_engine, {})
+        _engines.check(scenario, reference_engine)  # e.g. a user's controller FMU for the monolithic engine
+        _engines.check(scenario, engine)
+        if reference_engine == "cosim":
+            reference, check = _converged_reference(scenario, progress)
+        else:
+            reference = _engines.run(scenario, reference_engine, progress=progress)
         other = reference if reference.interrupted else _engines.run(scenario, engine, progress=progress)
     else:
         if not (isinstance(first, RunResult) and isinstance(second, RunResult)):
@@ -169,7 +184,27 @@ def compare(
             )
     if len(labels) != 2 or not all(isinstance(x, str) for x in labels):
         raise ScenarioError(f"labels = {labels!r}: expected two strings")
-    return Comparison(reference, other, labels[0], labels[1])
+    return Comparison(reference, other, labels[0], labels[1], reference_check=check)
+
+
+def _converged_reference(scenario: Scenario, progress: bool | None) -> tuple[RunResult, dict[str, Any] | None]:
+    """The converged co-simulation reference of ``scenario`` and its check: the reference run
+    and the same at twice its macro step, compared (orchestrator/controllers/coupling.py)."""
+    from orchestrator.compare import largest_differences
+    from orchestrator.controllers.coupling import reference_options
+
+    options = reference_options(scenario)
+    reference = _engines.run(scenario.with_values(cosim=options), "cosim", progress=progress)
+    if reference.interrupted:
+        return reference, None
+    coarser = {**options, "macro_step_s": 2 * options["macro_step_s"]}
+    twice = _engines.run(scenario.with_values(cosim=coarser), "cosim", progress=progress)
+    check = {
+        "macro_step_s": coarser["macro_step_s"],
+        "status": twice.status,
+        "largest_difference_rel_peak": largest_differences(twice, reference),
+    }
+    return reference, check
 
 
 # --- sweeps -----------------------------------------------------------------------------------
@@ -326,3 +361,53 @@ def export_ssp(
     system = system_for_scenario(scenario)
     CoSimulation(system).free()  # loads and checks every FMU and connection, as a run does
     return write_ssp(scenario, path, system=system, stop_time_s=stop_time_s, step_s=step_s)
+
+
+# --- your own controller ----------------------------------------------------------------------
+def build_controller(script: PathLike, out_dir: PathLike | None = None, files: list[PathLike] | None = None):
+    """Build the controller FMU of the pythonfmu class in ``script`` (``maglev controller
+    build``): pythonfmu's build, then the units of the contract and the class's
+    ``output_dependencies()`` in its modelDescription, validated by fmpy. Returns a
+    ``BuiltController`` (``.path``, ``.class_name``, ``.notes``); ``files``: modules or folders
+    the script imports, shipped in the FMU's resources. docs/own_controller.md."""
+    from orchestrator.controllers.build import build_controller as build
+
+    if out_dir is not None:
+        prepare_output_dir(out_dir, "out")
+    return build(script, out_dir, files)
+
+
+def check_controller(fmu: PathLike, parameters: dict[str, Any] | None = None):
+    """Check a controller FMU made by any tool (``maglev controller check``): the interface
+    (names, causality, types, units), its output dependencies (declared against measured),
+    equilibrium at rest and a 1 mm gap step in a closed loop with our vehicle. Returns a
+    ``CheckReport`` (``.verdict``, ``.items``, ``.text()``, ``.exit_code``)."""
+    from orchestrator.controllers.check import check_controller as check
+
+    return check(fmu, parameters)
+
+
+def scorecard(
+    fmus: list[PathLike] | tuple[PathLike, ...] = (),
+    *,
+    out: PathLike | None = None,
+    workers: int | None = None,
+    builtin: tuple[str, ...] = ("utm01", "pid"),
+    progress: bool | None = None,
+):
+    """UTM-01, the PID (``builtin``) and each controller FMU of ``fmus`` on the scorecard's
+    suite of cases (``maglev scorecard``; orchestrator/controllers/scorecard.py); returns the
+    table of ``scorecard.csv`` (pandas, one row per controller and case) and, with ``out``,
+    writes ``scorecard.csv``, ``scorecard.md``, ``scorecard.png`` and ``scorecard.json`` there.
+    ``workers``: processes (default all cores)."""
+    from orchestrator.controllers.scorecard import run_scorecard, write_scorecard
+
+    folder = prepare_output_dir(out, "out") if out is not None else None
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        raise ScenarioError(f"workers = {workers!r}: not allowed; allowed: a whole number >= 1")
+    card = run_scorecard(list(fmus), builtin=tuple(builtin), workers=workers, progress=_progress(progress))
+    if folder is not None:
+        write_scorecard(card, folder)
+    frame = card.frame()
+    frame.attrs.update(wall_time_s=card.wall_time_s, workers=card.workers, suite_run_time_s=card.suite_run_time_s)
+    return frame

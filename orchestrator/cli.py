@@ -78,6 +78,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     options = _cosim_options(args)
     _api().api._engine(engine, options)  # an unknown engine, or co-simulation options for another engine
     scenario = _load(args.scenario, args.em, args)
+    engines.check(scenario, engine)  # e.g. a user's controller FMU for the monolithic engine: before any output
     out = prepare_output_dir(Path(args.out) if args.out else Path("results") / scenario.name)
     if args.parquet:
         _api().api._require_parquet()
@@ -121,20 +122,38 @@ def _print_summary(summary: dict, out: Path, parquet: bool = False) -> None:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
+    from orchestrator.controllers.choice import builtin_model
+    from orchestrator.controllers.coupling import reference_options
     from orchestrator.files import prepare_output_dir
 
     scenario = _load(args.scenario, args.em, args)
+    engines.check(scenario, "cosim")
     out = prepare_output_dir(Path(args.out) if args.out else Path("results") / f"{scenario.name}_compare")
-    print(f"maglev: {scenario.name}: co-simulation against the monolithic reference", file=sys.stderr)
+    if builtin_model(scenario) is not None:
+        print(f"maglev: {scenario.name}: co-simulation against the monolithic reference", file=sys.stderr)
+    else:
+        h = reference_options(scenario)["macro_step_s"]
+        print(
+            f"maglev: {scenario.name}: co-simulation against a converged co-simulation reference (Gauss-Seidel at "
+            f"{h * 1e3:g} ms, checked at {2 * h * 1e3:g} ms): the monolithic engine has no equations of a controller FMU",
+            file=sys.stderr,
+        )
     print(f"maglev: {engines.describe(scenario, 'cosim')}", file=sys.stderr)
     _note_compilation()
     comparison = _api().compare(scenario, progress=_progress(args))
     report = comparison.save(out)
     ref, other = comparison.reference, comparison.other
-    print(f"  largest difference relative to the reference's peak ({other.engine} vs {ref.engine}):")
+    print(f"  largest difference relative to the reference's peak ({comparison.other_label} vs {comparison.reference_label}):")
     for key, value in report["largest_difference_rel_peak"].items():
         print(f"  {key:16s} {'n/a' if value is None else f'{100 * value:.3f} %'}")
-    print(f"  wall time: {ref.wall_time_s:.1f} s monolithic, {other.wall_time_s:.1f} s co-simulation")
+    check = comparison.reference_check
+    if check is not None:
+        worst = max((v for v in check["largest_difference_rel_peak"].values() if v is not None), default=0.0)
+        print(
+            f"  the reference against the same at {check['macro_step_s'] * 1e3:g} ms: within {100 * worst:.3f} % "
+            "(its own error is about a third of that: second order in the macro step)"
+        )
+    print(f"  wall time: {ref.wall_time_s:.1f} s reference ({ref.engine}), {other.wall_time_s:.1f} s {other.engine}")
     print(f"  results in {out}/ (compare.png, compare.json)")
     if comparison.status == "interrupted":
         print(f"maglev: interrupted; the results so far are in {out}/", file=sys.stderr)
@@ -205,6 +224,60 @@ def cmd_export_ssp(args: argparse.Namespace) -> int:
     n_par = len(root.findall(".//ssv:Parameter", NS))
     print(f"{path}: {len(names) - 1} FMUs, {n_conn} connections, {n_par} parameter values", file=sys.stderr)
     return EXIT_OK
+
+
+# --- your own controller --------------------------------------------------------------------------
+def cmd_controller_build(args: argparse.Namespace) -> int:
+    built = _api().build_controller(args.script, args.out, args.file)
+    print(f"{built.path}  valid (fmpy validate: no problems)")
+    for note in built.notes:
+        print(f"  {note}")
+    print(f"  next: maglev controller check {built.path}")
+    return EXIT_OK
+
+
+def _parameter_values(items: list[str] | None) -> dict[str, Any]:
+    """``["kp=30000", "mode=fast", "on=true"]`` -> ``{"kp": 30000.0, "mode": "fast", "on": True}``."""
+    import tomllib
+
+    values: dict[str, Any] = {}
+    for item in items or []:
+        name, sep, text = item.partition("=")
+        if not sep or not name.strip():
+            raise ScenarioError(f"--parameter {item!r}: expected NAME=VALUE")
+        try:
+            values[name.strip()] = tomllib.loads(f"v = {text.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            values[name.strip()] = text.strip()
+    return values
+
+
+def cmd_controller_check(args: argparse.Namespace) -> int:
+    import json
+
+    report = _api().check_controller(args.fmu, _parameter_values(args.parameter))
+    print(report.text())
+    if args.json:
+        from orchestrator.files import prepare_output_file, write_text_atomic
+
+        write_text_atomic(prepare_output_file(args.json, "--json"), json.dumps(report.to_dict(), indent=2, default=str) + "\n")
+    return report.exit_code
+
+
+def cmd_scorecard(args: argparse.Namespace) -> int:
+    from orchestrator.controllers.scorecard import critical_text, levitation_text
+    from orchestrator.files import prepare_output_dir
+
+    out = prepare_output_dir(Path(args.out))
+    print(f"maglev: scorecard of UTM-01, the PID{''.join(f', {Path(f).name}' for f in args.fmus)} -> {out}/", file=sys.stderr)
+    table = _api().scorecard(args.fmus, out=out, workers=args.workers, progress=not args.quiet)
+    for _, row in table.iterrows():
+        row = {k: (None if v != v else v) for k, v in row.to_dict().items()}  # NaN -> None
+        what = critical_text(row) if row.get("critical_speed_result") else levitation_text(row)
+        print(f"  {row['controller']:26s} {row['case']:22s} {what}")
+    took = f"{table.attrs['wall_time_s']:.1f} s on {table.attrs['workers']} workers"
+    print(f"  {took}; results in {out}/ (scorecard.csv, scorecard.md, scorecard.png, scorecard.json)")
+    return EXIT_ERROR if (table["status"] == "error").any() else EXIT_OK
 
 
 # --- the parser -------------------------------------------------------------------------------
@@ -288,6 +361,32 @@ def build_parser() -> argparse.ArgumentParser:
     build.add_argument("--out", help=f"output folder (default {default_out_dir()})")
     build.add_argument("--only", nargs="+", choices=list(SPECS), help="build only these FMUs")
     build.set_defaults(func=cmd_build)
+
+    controller = sub.add_parser("controller", help="your own levitation controller FMU: build it, check it")
+    controller_sub = controller.add_subparsers(dest="controller_command", required=True)
+    cbuild = controller_sub.add_parser(
+        "build", help="build a controller FMU from a pythonfmu class (units and output dependencies declared, fmpy-valid)"
+    )
+    cbuild.add_argument("script", help="Python file with one pythonfmu Fmi2Slave class")
+    cbuild.add_argument("--out", help="output folder (default: the script's folder); the FMU is <ClassName>.fmu")
+    cbuild.add_argument("--file", action="append", help="a module or folder the script imports (shipped in the FMU; repeatable)")
+    cbuild.set_defaults(func=cmd_controller_build)
+    ccheck = controller_sub.add_parser(
+        "check", help="check a controller FMU from any tool: interface, units, dependencies, equilibrium, a 1 mm gap step"
+    )
+    ccheck.add_argument("fmu", help="the controller FMU")
+    ccheck.add_argument("--parameter", action="append", metavar="NAME=VALUE", help="set a parameter of the FMU (repeatable)")
+    ccheck.add_argument("--json", metavar="FILE", help="also write the report as JSON")
+    ccheck.set_defaults(func=cmd_controller_check)
+
+    score = sub.add_parser("scorecard", help="UTM-01, the PID and your controller FMUs on a fixed suite of cases")
+    score.add_argument("fmus", nargs="*", metavar="FMU", help="controller FMUs to score beside UTM-01 and the PID")
+    score.add_argument("--out", default="results/scorecard", help="output folder (default results/scorecard)")
+    score.add_argument(
+        "--workers", type=_whole_number_at_least_1, help="parallel worker processes (default: all cores; 1 = in this process)"
+    )
+    score.add_argument("--quiet", action="store_true", help="no progress bar")
+    score.set_defaults(func=cmd_scorecard)
 
     ssp = sub.add_parser("export-ssp", help="write the coupled system as an SSP 1.0 archive (SystemStructure.ssd + FMUs)")
     ssp.add_argument("scenario", nargs="?", default=str(DEFAULT_SCENARIO), help="scenario TOML file")

@@ -50,6 +50,9 @@ class Comparison:
     other: RunResult
     reference_label: str
     other_label: str
+    # a co-simulation reference checked against the same at twice its macro step: that step,
+    # the check's status and its largest differences relative to the reference's peak
+    reference_check: dict[str, Any] | None = None
 
     @property
     def differences(self) -> dict[str, float | None]:
@@ -65,10 +68,23 @@ class Comparison:
             "reference": self.reference_label,
             "engine": self.other_label,
             "macro_step_s": other.extra.get("macro_step_s", ref.extra.get("macro_step_s")),
+            "reference_settings": self.reference_settings,
             "status": {"reference": ref.status, "engine": other.status},
             "largest_difference_rel_peak": self.differences,
             "wall_time_s": {"reference": ref.wall_time_s, "engine": other.wall_time_s},
+            **({"reference_check": self.reference_check} if self.reference_check is not None else {}),
         }
+
+    @property
+    def reference_settings(self) -> dict[str, Any]:
+        """What the reference run was: its engine and controller, and for a co-simulation its
+        scheme, macro step and corrector passes."""
+        from orchestrator.controllers.choice import label
+
+        ref = self.reference
+        settings: dict[str, Any] = {"engine": ref.engine, "controller": label(ref.scenario)}
+        settings.update({k: ref.extra[k] for k in ("scheme", "macro_step_s", "iterations") if k in ref.extra})
+        return settings
 
     @property
     def status(self) -> str:

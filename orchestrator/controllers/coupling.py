@@ -5,13 +5,17 @@ the rate ports (``acc_rate``, ``gap_rate`` in, ``voltage_rate`` out) are connect
 them (orchestrator/exchange.py ``check_connections``). :func:`without_rate_ports` gives the
 system that a controller without them gets, so that the coupling error of both cases can be
 measured on UTM-01 and the PID, whose monolithic runs are the truth
-(``bench/bench_controller_coupling.py``; docs/own_controller.md).
+(``bench/bench_controller_coupling.py``; docs/own_controller.md). :func:`reference_options`:
+the settings of the converged co-simulation that ``maglev compare`` takes as the reference of
+a user's controller FMU.
 """
 
 from __future__ import annotations
 
 from dataclasses import replace
+from typing import Any
 
+from orchestrator.scenario import Scenario
 from orchestrator.system import SystemDescription
 
 CONTROLLER = "controller"
@@ -31,3 +35,21 @@ def without_rate_ports(system: SystemDescription) -> SystemDescription:
             c = replace(c, rate_src=None)
         connections.append(c)
     return replace(system, connections=connections)
+
+
+# --- the converged co-simulation reference ------------------------------------------------------
+# ``maglev compare`` of a user's controller FMU, whose equations only the FMU has, compares
+# against a co-simulation at a quarter of the run's macro step (Gauss-Seidel, no corrector
+# pass). Measured on UTM-01 and the PID against their monolithic runs
+# (bench/bench_controller_coupling.py, docs/own_controller.md): the coupling error falls with
+# the square of the macro step, with the rate ports and without them (then through the mean
+# inputs and the backward secant of the voltage); corrector passes hardly help a controller
+# without rate ports (PID: 2.4 % -> 2.3 % of peak air gap at 1 ms) and cost 3x a pass each.
+REFERENCE_STEP_DIVISOR = 4
+REFERENCE_SCHEME = "gauss-seidel"
+
+
+def reference_options(scenario: Scenario) -> dict[str, Any]:
+    """The ``[cosim]`` settings of the converged reference of ``scenario``'s co-simulation."""
+    h = scenario.values["cosim"]["macro_step_s"]
+    return {"scheme": REFERENCE_SCHEME, "macro_step_s": h / REFERENCE_STEP_DIVISOR, "iterations": 0}
