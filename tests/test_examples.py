@@ -31,3 +31,22 @@ def test_compare_controllers(tmp_path: Path) -> None:
     assert comparison.other.scenario.values["cosim"]["controller_fmu"] == "pid"
     assert comparison.differences["voltage"] > 0.1  # two different controllers: clearly different voltages
     assert (tmp_path / "compare.png").is_file() and (tmp_path / "compare.json").is_file()
+
+
+def test_own_controller(tmp_path: Path, capsys) -> None:
+    """The worked example controller: built, checked, run beside UTM-01, a parameter set from
+    the scenario, and its coupling measured against a converged reference."""
+    done = example("own_controller")(run_length_m=40.0, out=tmp_path)
+    assert done["built"].path.is_file() and done["report"].verdict == "pass"
+    assert done["run"].status == "ok" and done["run"].summary["controller"].startswith("MaglevExamplePdController.fmu (GUID ")
+    assert done["versus"].differences["voltage"] > 0.1  # not UTM-01
+    assert done["stiffer"].summary["airgap_dev_min_mm"] != done["run"].summary["airgap_dev_min_mm"]  # kd reached the FMU
+    assert done["coupling"].reference_check is not None and (tmp_path / "coupling" / "compare.json").is_file()
+    assert "verdict: usable" in capsys.readouterr().out
+
+
+def test_sweep_gains(tmp_path: Path) -> None:
+    table = example("sweep_gains")(gains=(800.0, 1400.0), speeds_kmh=(300.0,), run_length_m=20.0, out=tmp_path, workers=1)
+    assert len(table) == 2 and (table["status"] == "ok").all() and (table["controller"] == "pid").all()
+    assert table["voltage_dev_max_v"].nunique() == 2  # the gain changed the runs
+    assert (tmp_path / "airgap_vs_kd.png").stat().st_size > 5_000
