@@ -11,7 +11,7 @@ the engine that runs any FMU:
 ``payload``                 a heavier car body: :data:`PAYLOAD_KG` kg of payload (the default i0 rises
                             with the square root of the weight)
 ``critical_speed_kimm03``   the lowest speed at which the vehicle touches the rail on KIMM03 (300 m
-                            runs, speed scanned 100..700 km/h by 100, the first bracket bisected to 10)
+                            runs, speed scanned 200..700 km/h by 100, the first bracket bisected to 10)
 ==========================  =========================================================================
 
 Per controller and case (``scorecard.csv``, one row each): kept levitation or where it
@@ -51,7 +51,7 @@ FINE_MACRO_STEP_S = 2.5e-4  # a controller without some of them (docstring)
 SAMPLE_INTERVAL_S = 1e-3  # the metrics of every run are taken on this time grid
 PAYLOAD_KG = 5000.0  # about 70 passengers of 70 kg: +26 % on the 19 t car body
 BASE_SCENARIO = SCENARIOS_DIR / "fig7_kimm02_300kmh.toml"
-BISECT = {"key": "run.speed_kmh", "low": 100.0, "high": 700.0, "scan_step": 100.0, "tolerance": 10.0}
+BISECT = {"key": "run.speed_kmh", "low": 200.0, "high": 700.0, "scan_step": 100.0, "tolerance": 10.0}
 CRITICAL_RUN_LENGTH_M = 300.0  # as the stability studies (scenarios/sweeps/stability*.toml)
 BUILTIN = ("utm01", "pid")
 
@@ -381,15 +381,15 @@ def _critical_row(row: dict[str, Any], bisect: dict[str, Any]) -> dict[str, Any]
 
 
 # --- files ----------------------------------------------------------------------------------------
-METRICS = (  # (column, what, unit, lower is better)
-    ("airgap_dev_peak_mm", "air gap: peak |deviation|", "mm", True),
-    ("airgap_dev_rms_mm", "air gap: RMS deviation", "mm", True),
-    ("sperling_wz", "car body: Sperling Wz", "", True),
-    ("iso2631_wrms_m_s2", "car body: ISO 2631 weighted RMS", "m/s²", True),
-    ("voltage_dev_max_v", "peak voltage deviation", "V", True),
-    ("current_max_a", "peak current", "A", True),
-    ("coil_power_mean_kw", "coil power R i², mean (8 circuits)", "kW", True),
-    ("coil_energy_kj_per_km", "coil energy per km", "kJ/km", True),
+METRICS = (  # (column, what, unit): the panels of scorecard.png and the rows of scorecard.md
+    ("airgap_dev_peak_mm", "air gap: largest deviation (either way)", "mm"),
+    ("airgap_dev_rms_mm", "air gap: RMS deviation", "mm"),
+    ("sperling_wz", "car body: Sperling Wz", ""),
+    ("iso2631_wrms_m_s2", "car body: ISO 2631 weighted RMS", "m/s²"),
+    ("voltage_dev_max_v", "peak voltage deviation", "V"),
+    ("current_max_a", "peak current", "A"),
+    ("coil_power_mean_kw", "coil power R i², mean (8 circuits)", "kW"),
+    ("coil_energy_kj_per_km", "coil energy per km", "kJ/km"),
 )
 
 
@@ -453,7 +453,7 @@ def markdown(card: Scorecard) -> str:
             lines.append("")
             continue
         lines.append("| levitation | " + " | ".join(levitation_text(by[(n, case)]) for n in names) + " |")
-        for column, what, unit, _ in METRICS:
+        for column, what, unit in METRICS:
             lines.append(
                 f"| {what}{f' [{unit}]' if unit else ''} | " + " | ".join(_fmt(by[(n, case)].get(column)) for n in names) + " |"
             )
@@ -478,7 +478,7 @@ def figure(card: Scorecard):
     width = 0.8 / max(1, len(names))
     x = np.arange(len(runs))
     colors = [f"C{i}" for i in range(len(names))]
-    for ax, (column, what, unit, _) in zip(axes, METRICS):
+    for ax, (column, what, unit) in zip(axes, METRICS):
         for i, name in enumerate(names):
             values = [by[(name, c)].get(column) for c in runs]
             heights = [v if isinstance(v, (int, float)) and v is not None and math.isfinite(v) else 0.0 for v in values]
@@ -499,11 +499,11 @@ def figure(card: Scorecard):
             height = speed if speed is not None else row["scan_high_kmh"]
             bar = ax.bar(i, height, 0.6, color=colors[i])[0]
             if speed is None:
-                bar.set_hatch("//")
+                bar.set_alpha(0.35)  # no contact up to the top of the scan
             ax.text(i, height, critical_text(row).split(" (")[0], ha="center", va="bottom", fontsize=7)
         ax.set_xticks(range(len(names)))
         ax.set_xticklabels(names, fontsize=8)
-        ax.set_title(f"{case}: first speed that touches the rail [km/h]", fontsize=9)
+        ax.set_title(f"{case}: first speed that touches the rail [km/h] (light: none up to the scan's top)", fontsize=8)
         ax.grid(True, axis="y", alpha=0.3)
     for ax in axes[panels:]:
         ax.set_visible(False)
