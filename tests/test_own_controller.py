@@ -162,6 +162,24 @@ def test_controller_parameters_merge_name_by_name_and_sweep() -> None:
         maglev.sweep({"cosim.controller_parameters": [1.0]}, base=base, engine="monolithic", workers=1)
 
 
+def test_the_gain_sweep_file_and_a_bisection_over_a_cosimulation_setting(tmp_path: Path) -> None:
+    from orchestrator.sweep import expand_runs, load_sweep, stability_cases
+
+    definition = load_sweep(ROOT / "scenarios" / "sweeps" / "utm01_gains.toml")
+    specs = expand_runs(definition, "monolithic")
+    gains = {
+        (s.scenario_values["cosim"]["controller_parameters"]["k1"], s.scenario_values["cosim"]["controller_parameters"]["k4"])
+        for s in specs
+    }
+    assert len(specs) == len(gains) == 9 and all(
+        s.scenario_values["cosim"]["controller_parameters"]["k5"] == 49500.0 for s in specs
+    )
+    path = tmp_path / "bisect_step.toml"
+    path.write_text('[grid]\n"run.speed_kmh" = [300.0]\n[bisect]\nkey = "cosim.macro_step_s"\nlow = 0.0002\nhigh = 0.002\n')
+    with pytest.raises(maglev.ScenarioError, match="cosim.macro_step_s: co-simulation settings"):
+        stability_cases(load_sweep(path), "monolithic", tmp_path)
+
+
 def test_payload_keeps_equilibrium_and_raises_the_current() -> None:
     """A heavier car body: the static force carries it (equilibrium stays at zero on a rigid,
     smooth track in both engines), i0 grows with the square root of the weight."""

@@ -245,16 +245,22 @@ def make_spec(
     return RunSpec(run_id, dict(parameters), scenario.to_dict(), base.name, str(base.base_dir), engine, keep_timeseries)
 
 
+def refuse_unused_keys(name: str, keys: list[str], engine: str) -> None:
+    """A monolithic engine refuses to vary a co-simulation setting (every run would be the same)."""
+    if not engine.startswith("monolithic"):
+        return
+    unused = [k for k in keys if k.split(".")[0] == "cosim" and k.split(".")[1] in COSIM_ONLY_KEYS]
+    if unused:
+        raise ScenarioError(
+            f"sweep {name!r}: {', '.join(unused)}: co-simulation settings; the {engine} engine does not use "
+            "them (every run would be the same); allowed: engine = 'cosim', or no such key varied"
+        )
+
+
 def expand_runs(sweep: Sweep, engine: str) -> list[RunSpec]:
     """All runs of ``sweep`` with ``engine``, each validated. A monolithic engine refuses a
     grid over a co-simulation setting (every run would be the same)."""
-    if engine.startswith("monolithic"):
-        unused = [k for k in sweep.parameter_keys if k.split(".")[0] == "cosim" and k.split(".")[1] in COSIM_ONLY_KEYS]
-        if unused:
-            raise ScenarioError(
-                f"sweep {sweep.name!r}: {', '.join(unused)}: co-simulation settings; the {engine} engine does not use "
-                "them (every run would be the same); allowed: engine = 'cosim', or no such key on the grid"
-            )
+    refuse_unused_keys(sweep.name, sweep.parameter_keys, engine)
     specs = [make_spec(sweep.base, p, engine, sweep.keep_timeseries) for p in grid_points(sweep.axes)]
     ids = [s.run_id for s in specs]
     if len(set(ids)) != len(ids):

@@ -17,7 +17,7 @@ import numpy as np
 
 from orchestrator.files import write_atomic
 from orchestrator.scenario import Scenario, ScenarioError
-from orchestrator.sweep.definition import RunSpec, Sweep, grid_points, make_spec, run_id_of, split_key
+from orchestrator.sweep.definition import RunSpec, Sweep, grid_points, make_spec, refuse_unused_keys, run_id_of, split_key
 from orchestrator.sweep.executors import execute_runs, make_executor
 from orchestrator.sweep.runner import _progress_bar, execute_run
 from orchestrator.sweep.store import csv_columns, is_done, json_bytes, read_summary, sweep_manifest, write_run_result
@@ -169,6 +169,7 @@ def stability_cases(sweep: Sweep, engine: str, out_dir: Path) -> list[StabilityC
     settings = parse_bisect(sweep.bisect)
     if settings.key in sweep.parameter_keys:
         raise ScenarioError(f"[bisect] key = {settings.key!r} is also a grid key; it must be only the bisected one")
+    refuse_unused_keys(sweep.name, [*sweep.parameter_keys, settings.key], engine)
     cases = []
     for point in grid_points(sweep.axes):
         make_spec(sweep.base, {**point, settings.key: settings.low}, engine, False)  # validate early
