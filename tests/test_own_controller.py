@@ -96,12 +96,23 @@ def test_monolithic_engine_refuses_a_controller_fmu_saying_what_to_run(example_f
         maglev.run(short(cosim={"controller_parameters": {"rate_outputs": "secant"}}), engine="monolithic")
 
 
-def test_summary_names_a_user_fmu_by_file_and_guid(example_fmu: Path) -> None:
+def test_summary_names_a_user_fmu_by_file_and_guid(example_fmu: Path, tmp_path: Path) -> None:
+    """... and a sweep's fingerprint knows it: a rebuilt FMU at the same path is run again."""
+    import shutil
+
     from fmpy import read_model_description
+
+    from orchestrator.sweep import make_spec
 
     result = maglev.run(short(cosim={"controller_fmu": str(example_fmu)}), progress=False)
     guid = read_model_description(str(example_fmu)).guid
     assert result.status == "ok" and result.summary["controller"] == f"{example_fmu.name} (GUID {guid})"
+    copy = tmp_path / example_fmu.name
+    shutil.copy2(example_fmu, copy)
+    spec = make_spec(short(cosim={"controller_fmu": str(copy)}), {"run.speed_kmh": 300.0}, "cosim", False)
+    before = spec.fingerprint
+    rebuilt = maglev.build_controller(EXAMPLE, tmp_path)  # the same class, a new GUID, the same path
+    assert rebuilt.path == copy and read_model_description(str(copy)).guid != guid and spec.fingerprint != before
 
 
 # --- controller parameters -------------------------------------------------------------------------

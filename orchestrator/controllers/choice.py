@@ -238,6 +238,15 @@ def fmu_parameter_values(scenario: Scenario) -> dict[str, Any]:
 _GUIDS: dict[tuple[str, int, int], str] = {}
 
 
+def fmu_guid(path: Path) -> str:
+    """The GUID of the FMU at ``path``, read once per file version."""
+    stat = path.stat()
+    key = (str(path.resolve()), stat.st_mtime_ns, stat.st_size)
+    if key not in _GUIDS:
+        _GUIDS[key] = fmu_description(path).guid
+    return _GUIDS[key]
+
+
 def label(scenario: Scenario) -> str:
     """The controller in a summary: ``utm01``, ``pid``, or the FMU's file name with its GUID,
     e.g. ``my_controller.fmu (GUID 8a2822c6-f972-...)``."""
@@ -245,14 +254,9 @@ def label(scenario: Scenario) -> str:
     if model is not None:
         return model.name
     path = user_fmu_path(scenario)
-    try:
-        stat = path.stat()
-    except OSError:
+    if not path.is_file():
         return path.name
-    key = (str(path.resolve()), stat.st_mtime_ns, stat.st_size)
-    if key not in _GUIDS:
-        _GUIDS[key] = fmu_description(path).guid
-    return f"{path.name} (GUID {_GUIDS[key]})"
+    return f"{path.name} (GUID {fmu_guid(path)})"
 
 
 def title(scenario: Scenario) -> str:

@@ -67,8 +67,23 @@ class RunSpec:
         for (section, key), default in NOT_IN_FINGERPRINT.items():
             if values.get(section, {}).get(key, default) == default:
                 values.get(section, {}).pop(key, None)
-        text = json.dumps([values, self.engine, self.keep_timeseries], sort_keys=True, default=str)
+        identity = [values, self.engine, self.keep_timeseries]
+        guid = self._controller_guid()
+        if guid is not None:  # a user's controller FMU: a rebuilt one is another controller
+            identity.append(guid)
+        text = json.dumps(identity, sort_keys=True, default=str)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+    def _controller_guid(self) -> str | None:
+        """The GUID of the user's controller FMU the run names (None: UTM-01, the PID, or no
+        such file)."""
+        from orchestrator.controllers.choice import CONTROLLER_FMU_NAMES, fmu_guid
+
+        given = self.scenario_values.get("cosim", {}).get("controller_fmu")
+        if given is None or given in CONTROLLER_FMU_NAMES:
+            return None
+        path = Path(given) if Path(given).is_absolute() else Path(self.base_dir) / given
+        return fmu_guid(path) if path.is_file() else None
 
     def scenario(self) -> Scenario:
         return Scenario.from_dict(self.scenario_values, name=self.scenario_name, base_dir=Path(self.base_dir))
