@@ -332,7 +332,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_cosim_options(run)
     run.set_defaults(func=cmd_run)
 
-    compare = sub.add_parser("compare", help="run co-simulation and monolithic engines; write compare.json and compare.png")
+    compare = sub.add_parser(
+        "compare", help="the co-simulation against its reference (monolithic; a converged co-simulation for a controller FMU)"
+    )
     _add_scenario_options(compare, "results/<scenario name>_compare")
     _add_cosim_options(compare)
     compare.set_defaults(func=cmd_compare)
