@@ -352,24 +352,33 @@ def test_guideway_fmu_matches_model(fmus: dict[str, Path], unzipped: dict[str, s
         f.free()
 
 
-def test_controller_fmu_matches_model_for_any_step(fmus: dict[str, Path], unzipped: dict[str, str]) -> None:
+@pytest.mark.parametrize("rates", ["secant", "derivative"])
+def test_controller_fmu_matches_model_for_any_step(fmus: dict[str, Path], unzipped: dict[str, str], rates: str) -> None:
+    """Voltage and voltage_rate against the model for steps of varying size: the rate as the
+    secant over the next step (of the size of the last one) or as ``C (A x + B y) + D ydot``."""
     ss = ctl.utm01_matrices(ctl.ControllerParams(k2=400.0))
-    f = make(fmus, unzipped, "controller", {"k2": 400.0})
+    f = make(fmus, unzipped, "controller", {"k2": 400.0, "rate_outputs": rates})
     x = np.zeros((8, 5))
     steps = [DT, DT / 2, 2 * DT] * (N_STEPS // 3)
     try:
-        t = 0.0
+        t, last = 0.0, DT  # the step the FMU expects before its first: the DefaultExperiment's
         for h in steps:
             c = np.arange(8)
             acc, gap = 2.0 * np.sin(20 * t + c), 1e-3 * np.cos(15 * t + c)
             acc_rate, gap_rate = 40.0 * np.cos(20 * t + c), -15e-3 * np.sin(15 * t + c)
             for name, value in (("acc", acc), ("gap", gap), ("acc_rate", acc_rate), ("gap_rate", gap_rate)):
                 f.set_array(name, value)
-            y = ctl.measurements(acc, gap)
-            assert close(f.get("voltage", 8), ctl.voltage(x, y, ss))
+            y, ydot = ctl.measurements(acc, gap), ctl.measurements(acc_rate, gap_rate)
+            v = ctl.voltage(x, y, ss)
+            assert close(f.get("voltage", 8), v)
+            if rates == "secant":
+                ahead = ctl.voltage(ctl.advance(x, y, ydot, ctl.discretise(ss, last)), y + ydot * last, ss)
+                assert close(f.get("voltage_rate", 8), (ahead - v) / last, 1e-7)
+            else:
+                assert close(f.get("voltage_rate", 8), ctl.voltage(ctl.derivatives(x, y, ss), ydot, ss))
             f.step(h)
-            x = ctl.advance(x, y, ctl.measurements(acc_rate, gap_rate), ctl.discretise(ss, h))
-            t += h
+            x = ctl.advance(x, y, ydot, ctl.discretise(ss, h))
+            t, last = t + h, h
         assert np.max(np.abs(x)) > 1e-3
     finally:
         f.free()
@@ -473,19 +482,28 @@ def test_contact_with_the_rail_stops_the_step(fmus: dict[str, Path], unzipped: d
 # --- all three together --------------------------------------------------------------------
 def test_three_fmus_in_one_process_coupled(fmus: dict[str, Path], unzipped: dict[str, str]) -> None:
     """Closed loop at rest on the rigid approach: everything stays in equilibrium, and each
-    FMU imported its model module and its support module from an FMU's resources folder of
-    its own kind (pythonfmu imports a module name once per process: another test may have
-    loaded the same FMU from another folder first), never from the source tree."""
+    FMU imported its support module from an FMU's resources folder of its own kind and its
+    model module from that file's stable copy (pythonfmu imports a module name once per
+    process: another test may have loaded the same FMU from another folder first), never
+    from the source tree."""
     v = make(fmus, unzipped, "vehicle", name="v")
     g = make(fmus, unzipped, "guideway", {"profile": "none"}, name="g")
     c = make(fmus, unzipped, "controller", name="c")
     try:
         for key in ("vehicle", "guideway", "controller"):
-            for module in (sys.modules[f"maglev_{key}_model"], sys.modules[f"maglev_{key}_fmu_support"]):
-                source = Path(module.__file__).resolve()
-                assert source.parent.name == "resources" and not source.is_relative_to(ROOT / "fmus")
-                md = read_model_description(str(source.parent.parent / "modelDescription.xml"))
-                assert md.coSimulation.modelIdentifier == read_model_description(str(fmus[key])).coSimulation.modelIdentifier
+            support_file = Path(sys.modules[f"maglev_{key}_fmu_support"].__file__).resolve()
+            resources = support_file.parent
+            assert resources.name == "resources" and not support_file.is_relative_to(ROOT / "fmus")
+            md = read_model_description(str(resources.parent / "modelDescription.xml"))
+            assert md.coSimulation.modelIdentifier == read_model_description(str(fmus[key])).coSimulation.modelIdentifier
+            # the model module: with numba, from its stable copy in the kernel cache
+            # (support.import_model), else from resources; either way the file of an FMU of its kind
+            model_file = Path(sys.modules[f"maglev_{key}_model"].__file__).resolve()
+            if sys.modules[f"maglev_{key}_fmu_support"].JIT_ENABLED:
+                assert model_file.parent.name.startswith(f"fmu-maglev_{key}_model-")
+            else:
+                assert model_file.parent.name == "resources"
+            assert model_file.read_bytes() == (resources / model_file.name).read_bytes()
         f0 = veh.VehicleParams().static_magnet_force_n
         for _ in range(20):
             for name in ("w_magnet", "wdot_magnet"):
