@@ -372,6 +372,30 @@ def native_files(fmu: Path) -> dict[str, bytes]:
     return files
 
 
+def every_input(xml: bytes) -> dict[str, list[str]]:
+    """Output name -> every input name of a model description (what an output without declared
+    dependencies means in FMI 2.0, written out)."""
+    variables = list(ET.fromstring(xml).find("ModelVariables"))
+    inputs = [sv.get("name") for sv in variables if sv.get("causality") == "input"]
+    return {sv.get("name"): list(inputs) for sv in variables if sv.get("causality") == "output"}
+
+
+def finish_fmu(fmu: Path, units: dict[str, str] | None = None, dependencies: dict[str, list[str]] | None = None) -> None:
+    """Make an FMU that pythonfmu built pass ``fmpy validate``: add what pythonfmu leaves out of
+    its modelDescription.xml (the ``units`` of variables, by name, with their definitions; a
+    default experiment; the ModelStructure with the output ``dependencies`` and the
+    InitialUnknowns). ``dependencies``: output name -> the inputs it depends on directly, for
+    every output; None: every output on every input (the conservative declaration). The
+    public form of what :func:`build_fmu` does to our FMUs, for a user's pythonfmu class
+    (``maglev controller build``, orchestrator/controllers/build.py); like ours, the FMU gets
+    our loader in front of pythonfmu's linux64 binary where it can be built (:func:`native_files`)."""
+
+    def finish(xml: bytes) -> bytes:
+        return finish_model_description(xml, units or {}, every_input(xml) if dependencies is None else dependencies)
+
+    _rewrite_fmu(Path(fmu), finish, native_files(Path(fmu)))
+
+
 # --- building ---------------------------------------------------------------------------------
 def stage_source(text: str, fmu_name: str) -> str:
     """The staged copy of a wrapper script, model or shared module of the FMU ``fmu_name``:
