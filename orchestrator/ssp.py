@@ -227,17 +227,22 @@ def export_ssp(
     with zipfile.ZipFile(partial, "w", zipfile.ZIP_DEFLATED) as zf:
         zf.writestr("SystemStructure.ssd", ssd)
         for unit, spec in system.units.items():
-            zf.writestr(sources[unit], with_start_values(Path(spec.path), spec.parameters, fmus[unit]))
+            zf.writestr(sources[unit], with_start_values(Path(spec.path), spec.parameters, fmus[unit], (stop, step)))
     partial.replace(out)
     return out
 
 
-def with_start_values(fmu: Path, values: dict[str, Any], described: _Described) -> bytes:
+def with_start_values(
+    fmu: Path, values: dict[str, Any], described: _Described, experiment: tuple[float, float] | None = None
+) -> bytes:
     """The FMU file at ``fmu`` with ``values`` as its parameters' start values: in
     modelDescription.xml, and, for FMUs built by this project (which read it when they are
     instantiated), in ``resources/start_values.json``. So the archive runs the scenario in a
     host that applies none of its parameter bindings (fmpy's SSP master), or only some of
-    them. Another tool's FMU gets only the model description's start values changed."""
+    them. Another tool's FMU gets only the model description's start values changed.
+    ``experiment``: ``(stop time, step)`` [s] of the scenario, for the model description's
+    DefaultExperiment (a host that reads the run from an FMU, e.g. the fmu-manipulation-toolbox
+    container, then runs the scenario's, not the Fig. 7 case's 9 s)."""
     import io
     import json
 
@@ -251,8 +256,8 @@ def with_start_values(fmu: Path, values: dict[str, Any], described: _Described) 
         ours = any(name.endswith("_fmu_support.py") and name.startswith("resources/maglev_") for name in names)
         for item in src.infolist():
             data = src.read(item.filename)
-            if item.filename == "modelDescription.xml" and values:
-                data = _start_values_xml(data, values)
+            if item.filename == "modelDescription.xml":
+                data = _start_values_xml(data, values, experiment)
             if item.filename != "resources/start_values.json":
                 dst.writestr(item, data)
         if ours and values:
@@ -266,9 +271,14 @@ def _typed(variable: Any, value: Any) -> Any:
     return {"Real": float, "Integer": int, "Enumeration": int, "Boolean": bool}.get(variable.type, str)(value)
 
 
-def _start_values_xml(xml: bytes, values: dict[str, Any]) -> bytes:
-    """modelDescription.xml with ``start`` of the variables named in ``values`` replaced."""
+def _start_values_xml(xml: bytes, values: dict[str, Any], experiment: tuple[float, float] | None = None) -> bytes:
+    """modelDescription.xml with ``start`` of the variables named in ``values`` replaced (and
+    the DefaultExperiment's stop time and step, if ``experiment`` is given)."""
     root = ET.fromstring(xml)
+    default = root.find("DefaultExperiment")
+    if experiment is not None and default is not None:
+        default.set("stopTime", repr(float(experiment[0])))
+        default.set("stepSize", repr(float(experiment[1])))
     for sv in root.find("ModelVariables"):
         if sv.get("name") in values:
             value, kind = values[sv.get("name")], sv[0]

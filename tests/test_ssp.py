@@ -97,7 +97,9 @@ def test_archive_fmus_carry_the_scenario_as_their_defaults(archive: Path, tmp_pa
         for unit in ("vehicle", "guideway", "controller"):
             fmu = tmp_path / f"{unit}.fmu"
             fmu.write_bytes(zf.read(f"resources/maglev_{unit}.fmu"))
-            starts = {v.name: v.start for v in read_model_description(str(fmu)).modelVariables}
+            md = read_model_description(str(fmu))
+            starts = {v.name: v.start for v in md.modelVariables}
+            assert float(md.defaultExperiment.stopTime) == STOP_S  # the scenario's run, not the Fig. 7 case's 9 s
             with zipfile.ZipFile(fmu) as inner:
                 shipped = json.loads(inner.read("resources/start_values.json"))
             assert shipped == params[unit], unit
