@@ -393,7 +393,6 @@ class InputSignal:
         self.time = float(times[0]) if np.all(times == times[0]) else None
 
 
-
 class MaglevSlave(Fmi2Slave):
     """Base of the maglev FMUs: parameters in ``self._par``, time ``self._t`` (start ``self._t0``).
 
@@ -603,15 +602,17 @@ class MaglevSlave(Fmi2Slave):
 
     def _concatenate_outputs(self, out: dict[str, Any]) -> np.ndarray:
         """The registered outputs of ``out`` as one flat float vector, in registration order."""
-        offsets = self._flat_offsets
-        sizes = self._flat_sizes
+        slots = self.__dict__.get("_flat_slots_cache")
+        if slots is None:  # checked once: the outputs keep their sizes
+            sizes, offsets = self._flat_sizes, self._flat_offsets
+            for key, n in sizes.items():
+                if np.size(out[key]) != n:  # every element of an output array must be registered
+                    raise ValueError(f"outputs {dict(sizes)} do not match the arrays of _outputs() ({key}: {np.size(out[key])})")
+            slots = [(key, slice(offsets[key], offsets[key] + n)) for key, n in sizes.items()]
+            self.__dict__["_flat_slots_cache"] = slots
         flat = np.empty(self._flat_total)
-        for key, n in sizes.items():
-            value = out[key]
-            if np.size(value) != n:  # every element of an output array must be registered
-                raise ValueError(f"outputs {dict(sizes)} do not match the arrays of _outputs() ({key}: {np.size(value)})")
-            start = offsets[key]
-            flat[start : start + n] = value
+        for key, where in slots:
+            flat[where] = out[key]
         return flat
 
     def _flat_outputs(self, plan: np.ndarray | None = None) -> np.ndarray:

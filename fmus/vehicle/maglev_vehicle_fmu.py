@@ -66,6 +66,7 @@ INPUT_ARRAYS = ("voltage", "voltage_rate", "w_magnet", "wdot_magnet", "w_sensor"
 PREVIEW_INPUTS = ("wdot_magnet_step2", "wdot_sensor_step2")  # the surface's rates over the step after the next
 CORE_INPUTS = frozenset(("w_magnet", "w_sensor"))  # inputs of vehicle_core
 RATE_OUTPUTS = ("gap_rate", "force_rate", "acc_rate")  # the secants of the lookahead (vehicle_rates)
+ZERO_RATES = {"gap_rate": np.zeros(N_CIR), "force_rate": np.zeros(N_MAG), "acc_rate": np.zeros(N_CIR)}  # placeholders
 
 
 class MaglevVehicle(support.MaglevSlave):
@@ -235,8 +236,7 @@ class MaglevVehicle(support.MaglevSlave):
         lookahead, the dearest part) are written into it only when the plan reads one."""
         core = self._core_outputs()
         if self._flat is None:
-            zeros = {k: np.zeros(self._flat_sizes[k]) for k in RATE_OUTPUTS}
-            self._flat = self._concatenate_outputs({**core, **zeros})
+            self._flat = self._concatenate_outputs({**core, **ZERO_RATES})
         if not self._flat_rates and (plan is None or self._reads_rates(plan)):
             for key, values in self._rates(core).items():
                 start = self._flat_offsets[key]
