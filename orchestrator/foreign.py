@@ -11,6 +11,9 @@ returns ``{"time": t, "unit.var": values}`` for ``t = h .. n h``. The masters (:
 - ``fmpy``: fmpy's SSP master, ``simulate_ssp(archive, stop_time=..., step_size=...)``, nothing else;
 - ``ecos``: ecospy's SSP loader (``EcosSimulation(ssp_path=..., step_size=...)``),
   ``init(parameter_set="scenario")`` (ecos applies no binding unless a set is named: :func:`run_ecos`);
+- ``ecos-cli``: the ecos command-line tool that ecospy ships (a C++ host with no Python inside:
+  our FMUs' loader starts the Python they were built for), run with an environment that
+  names no Python (:func:`run_ecos_cli`);
 - ``cofmupy``: cofmupy's Coordinator, Jacobi (its default), on the archive's FMUs and
   connections with no initialization values (it sets and reads Real variables only);
 - ``cofmupy-gauss-seidel``: the same in Gauss-Seidel, the units stepped guideway, vehicle,
@@ -48,6 +51,7 @@ MASTERS = (
     "libcosim-api",
     "fmpy",
     "ecos",
+    "ecos-cli",
     "cofmupy",
     "cofmupy-gauss-seidel",
     "fmu-container",
@@ -116,7 +120,8 @@ def available(master: str) -> str | None:
     import importlib.util
 
     kind = master.partition(":")[0]
-    module = {"libcosim": "libcosimpy", "libcosim-api": "libcosimpy", "fmpy": "fmpy", "ecos": "ecospy"}.get(kind)
+    modules = {"libcosim": "libcosimpy", "libcosim-api": "libcosimpy", "fmpy": "fmpy", "ecos": "ecospy", "ecos-cli": "ecospy"}
+    module = modules.get(kind)
     if module and importlib.util.find_spec(module) is None:
         return f"{module} is not installed"
     if kind.startswith("fmu-container") and not Path(sys.executable).with_name("fmucontainer").is_file():
@@ -184,6 +189,70 @@ def run_ecos(ssp: Path | str, stop_time_s: float, step_s: float) -> dict[str, np
         sim.terminate()
     finally:
         sim.free()
+    out["time"] = step_s * np.arange(1, n + 1)
+    return out
+
+
+def ecos_tool() -> tuple[Path, Path | None]:
+    """The ecos command-line tool that ecospy ships, and the folder of the ``libtbb.so.12`` it
+    needs when that is PyPI's copy in the environment's ``lib/`` (None: a system copy, found
+    as usual). Raises ImportError when either is missing."""
+    import ctypes.util
+    import importlib.util
+
+    spec = importlib.util.find_spec("ecospy")
+    if spec is None or not spec.submodule_search_locations:
+        raise ImportError("ecospy is not installed")
+    tool = Path(next(iter(spec.submodule_search_locations))) / "binaries" / "ecos"
+    if not tool.is_file():
+        raise ImportError(f"ecospy has no command-line tool at {tool}")
+    for folder in (Path(sys.prefix) / "lib", Path(sys.base_prefix) / "lib"):
+        if (folder / "libtbb.so.12").is_file():
+            return tool, folder
+    if ctypes.util.find_library("tbb") is None:
+        raise ImportError("ecos needs libtbb.so.12: pip install tbb (or apt-get install libtbb12)")
+    return tool, None
+
+
+def run_ecos_cli(ssp: Path | str, stop_time_s: float, step_s: float) -> dict[str, np.ndarray]:
+    """``ecos simulate --path ARCHIVE --stopTime T --stepSize H --parameterSet scenario``, the
+    ecos command-line tool, and its CSV record (all variables after each step, written with
+    6 decimals: 1 um of air gap, far below the targets).
+
+    The tool is a C++ host without Python: it is run with an environment that holds only
+    ``PATH``, the folder of ecos's own ``libtbb.so.12`` (``LD_LIBRARY_PATH``) and where the
+    user's caches are (``HOME``, ``XDG_CACHE_HOME``), nothing of Python; the FMUs' loader
+    finds the interpreter they were built for. A run that fails, or an exit status other
+    than 0 (e.g. an abort at exit), raises RuntimeError with the tool's output. The wheel
+    may drop the tool's execute bit, so a copy is run."""
+    import shutil
+
+    tool, tbb = ecos_tool()
+    n = n_steps(stop_time_s, step_s)
+    with tempfile.TemporaryDirectory(prefix="maglev-ecos-cli-") as tmp:
+        exe, archive = Path(tmp) / "ecos", Path(tmp) / "system.ssp"
+        shutil.copy(tool, exe)
+        exe.chmod(0o755)
+        shutil.copy(ssp, archive)
+        env = {"PATH": "/usr/bin:/bin"}
+        env.update({k: os.environ[k] for k in ("HOME", "XDG_CACHE_HOME") if k in os.environ})
+        if tbb is not None:
+            env["LD_LIBRARY_PATH"] = str(tbb)
+        cmd = [str(exe), "simulate", "--path", archive.name, "--stopTime", repr(n * step_s), "--stepSize", repr(step_s)]
+        cmd += ["--parameterSet", "scenario", "--noParallel", "--logLevel", "warn"]
+        proc = subprocess.run(cmd, cwd=tmp, env=env, capture_output=True, text=True, timeout=1800, stdin=subprocess.DEVNULL)
+        record = Path(tmp) / "system.csv"
+        if proc.returncode != 0 or not record.is_file():
+            raise RuntimeError(f"ecos simulate failed (exit {proc.returncode}):\n{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}")
+        with record.open() as f:
+            header = [name.strip() for name in f.readline().split(",")]
+        column = {name.partition("[REAL]")[0]: i for i, name in enumerate(header) if name.endswith("[REAL]")}
+        keys = [(f"{u}.{v}", f"{u}::{v}") for u, names in RECORD.items() for v in names]
+        used = [column[ident] for _key, ident in keys]  # Real columns only (String parameters are logged too)
+        rows = np.loadtxt(record, delimiter=",", skiprows=2, usecols=used, ndmin=2)  # row 0: the initial point
+    if rows.shape[0] != n:
+        raise RuntimeError(f"ecos simulate recorded {rows.shape[0]} steps, expected {n}")
+    out = {key: rows[:, i].copy() for i, (key, _ident) in enumerate(keys)}
     out["time"] = step_s * np.arange(1, n + 1)
     return out
 
@@ -329,6 +398,8 @@ def run_here(master: str, ssp: Path | str, stop_time_s: float, step_s: float) ->
     kind, _, option = master.partition(":")
     if kind == "ecos":
         return run_ecos(ssp, stop_time_s, step_s)
+    if kind == "ecos-cli":
+        return run_ecos_cli(ssp, stop_time_s, step_s)
     if kind == "cofmupy":
         return run_cofmupy(ssp, stop_time_s, step_s)
     if kind == "cofmupy-gauss-seidel":

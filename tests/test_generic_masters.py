@@ -1,7 +1,8 @@
 """Our FMUs in other tools' generic masters, against the monolithic engine (issue 11):
 ecos (ecospy), cofmupy and the fmu-manipulation-toolbox's FMU container, each on the
 ``maglev export-ssp`` archive of quick_100m (and, slow, of the full Fig. 7 case) with no
-parameter set passed by hand. libcosim and fmpy: tests/test_libcosim.py, tests/test_ssp.py.
+parameter set passed by hand, and ecos's command-line tool (a C++ host with no Python in its
+environment). libcosim and fmpy: tests/test_libcosim.py, tests/test_ssp.py.
 
 Targets (issue 11, a generic master at 1 ms): air gap, car body acceleration, midspan
 deflection and current within 2 % of the monolithic run's peak, bogie acceleration 5 %,
@@ -64,10 +65,28 @@ def test_quick_case_is_not_the_fmus_defaults(quick_case) -> None:
     assert np.abs(quick_case.monolithic.channels["deflection_mid"]).max() > 1e-3
 
 
-@pytest.mark.skipif(importlib.util.find_spec("ecospy") is None, reason="ecospy is not installed")
-def test_ecos_meets_the_targets(quick_case) -> None:
-    _data, diff = run_against_monolithic("ecos", quick_case)
+@pytest.fixture(scope="module")
+def ecos_quick(quick_case) -> dict:
+    """ecospy's record of quick_100m and its largest differences from the monolithic engine."""
+    if importlib.util.find_spec("ecospy") is None:
+        pytest.skip("ecospy is not installed")
+    data, diff = run_against_monolithic("ecos", quick_case)
+    return {"data": data, "diff": diff}
+
+
+def test_ecos_meets_the_targets(ecos_quick) -> None:
+    assert not missed_targets(ecos_quick["diff"]), ecos_quick["diff"]
+
+
+def test_ecos_command_line_tool_runs_the_archive_with_no_python_in_its_environment(quick_case, ecos_quick) -> None:
+    """``ecos simulate`` (a C++ host) with only PATH, tbb's folder and the cache locations in
+    its environment: the FMUs' loader finds their Python, the run exits 0 (no abort at exit),
+    and it records what ecospy records, to the 6 decimals of its CSV."""
+    data, diff = run_against_monolithic("ecos-cli", quick_case)
     assert not missed_targets(diff), diff
+    for key, values in ecos_quick["data"].items():
+        if key not in ("time", "wall_time_s"):
+            assert np.abs(data[key] - values).max() <= 5.0001e-7, key  # half the CSV's last digit
 
 
 def test_cofmupy_runs_real_variables_only_and_meets_the_targets(quick_case, cofmupy_env) -> None:
