@@ -66,7 +66,8 @@ INPUT_ARRAYS = ("voltage", "voltage_rate", "w_magnet", "wdot_magnet", "w_sensor"
 PREVIEW_INPUTS = ("wdot_magnet_step2", "wdot_sensor_step2")  # the surface's rates over the step after the next
 CORE_INPUTS = frozenset(("w_magnet", "w_sensor"))  # inputs of vehicle_core
 RATE_OUTPUTS = ("gap_rate", "force_rate", "acc_rate")  # the secants of the lookahead (vehicle_rates)
-ZERO_RATES = {"gap_rate": np.zeros(N_CIR), "force_rate": np.zeros(N_MAG), "acc_rate": np.zeros(N_CIR)}  # until a read needs the rates
+# the RATE_OUTPUTS in the flat output vector until a read needs them
+ZERO_RATES = {"gap_rate": np.zeros(N_CIR), "force_rate": np.zeros(N_MAG), "acc_rate": np.zeros(N_CIR)}
 
 
 class MaglevVehicle(support.MaglevSlave):
