@@ -71,6 +71,8 @@ RECORD: dict[str, list[str]] = {
     "guideway": ["deflection_mid"],
     "controller": _n("voltage", 8),
 }
+# record key -> ecos's name of the variable ("unit::var")
+ECOS_RECORD = [(f"{u}.{v}", f"{u}::{v}") for u, names in RECORD.items() for v in names]
 # RunResult channel -> (unit, outputs), as orchestrator.compare.largest_differences compares them
 CHANNELS: dict[str, tuple[str, list[str]]] = {
     "airgap": ("vehicle", _n("airgap", 16)),
@@ -177,14 +179,13 @@ def run_ecos(ssp: Path | str, stop_time_s: float, step_s: float) -> dict[str, np
     EcosLib.set_log_level("warn")
     n = n_steps(stop_time_s, step_s)
     out = _record_arrays(n)
-    keys = [(f"{u}.{v}", f"{u}::{v}") for u, names in RECORD.items() for v in names]
     sim = EcosSimulation(ssp_path=str(ssp), step_size=step_s)
     try:
         if not sim.init(parameter_set="scenario"):
             raise RuntimeError(f"ecos: init failed: {EcosLib.get_last_error()}")
         for k in range(n):
             sim.step(1)
-            for key, ident in keys:
+            for key, ident in ECOS_RECORD:
                 out[key][k] = sim.get_real(ident)
         sim.terminate()
     finally:
@@ -194,10 +195,8 @@ def run_ecos(ssp: Path | str, stop_time_s: float, step_s: float) -> dict[str, np
 
 
 def ecos_tool() -> tuple[Path, Path | None]:
-    """The ecos command-line tool that ecospy ships, and the folder of the ``libtbb.so.12`` it
-    needs when that is PyPI's copy in the environment's ``lib/`` (None: a system copy, found
-    as usual). Raises ImportError when either is missing."""
-    import ctypes.util
+    """The ecos command-line tool that ecospy ships, and :func:`tbb_folder`. Raises
+    ImportError when either is missing."""
     import importlib.util
 
     spec = importlib.util.find_spec("ecospy")
@@ -206,12 +205,7 @@ def ecos_tool() -> tuple[Path, Path | None]:
     tool = Path(next(iter(spec.submodule_search_locations))) / "binaries" / "ecos"
     if not tool.is_file():
         raise ImportError(f"ecospy has no command-line tool at {tool}")
-    for folder in (Path(sys.prefix) / "lib", Path(sys.base_prefix) / "lib"):
-        if (folder / "libtbb.so.12").is_file():
-            return tool, folder
-    if ctypes.util.find_library("tbb") is None:
-        raise ImportError("ecos needs libtbb.so.12: pip install tbb (or apt-get install libtbb12)")
-    return tool, None
+    return tool, tbb_folder()
 
 
 def run_ecos_cli(ssp: Path | str, stop_time_s: float, step_s: float) -> dict[str, np.ndarray]:
@@ -247,31 +241,37 @@ def run_ecos_cli(ssp: Path | str, stop_time_s: float, step_s: float) -> dict[str
         with record.open() as f:
             header = [name.strip() for name in f.readline().split(",")]
         column = {name.partition("[REAL]")[0]: i for i, name in enumerate(header) if name.endswith("[REAL]")}
-        keys = [(f"{u}.{v}", f"{u}::{v}") for u, names in RECORD.items() for v in names]
-        used = [column[ident] for _key, ident in keys]  # Real columns only (String parameters are logged too)
+        used = [column[ident] for _key, ident in ECOS_RECORD]  # Real columns only (String parameters are logged too)
         rows = np.loadtxt(record, delimiter=",", skiprows=2, usecols=used, ndmin=2)  # row 0: the initial point
     if rows.shape[0] != n:
         raise RuntimeError(f"ecos simulate recorded {rows.shape[0]} steps, expected {n}")
-    out = {key: rows[:, i].copy() for i, (key, _ident) in enumerate(keys)}
+    out = {key: rows[:, i].copy() for i, (key, _ident) in enumerate(ECOS_RECORD)}
     out["time"] = step_s * np.arange(1, n + 1)
     return out
 
 
-def load_tbb() -> None:
-    """Make ``libtbb.so.12`` (ecos's threading library) loadable without a system package:
-    PyPI's ``tbb`` wheel puts it into the environment's ``lib/``, which no library search
-    path names; loaded first by its full path, ecos's library finds it. Without the wheel,
-    a system copy (Debian's ``libtbb12``) is found as usual."""
-    import ctypes
+def tbb_folder() -> Path | None:
+    """The folder of ecos's threading library ``libtbb.so.12`` when it is PyPI's ``tbb``
+    wheel's copy in the environment's ``lib/``, which no library search path names; None
+    when a system copy (Debian's ``libtbb12``) is found as usual. ImportError: neither."""
     import ctypes.util
 
     for folder in (Path(sys.prefix) / "lib", Path(sys.base_prefix) / "lib"):
-        candidate = folder / "libtbb.so.12"
-        if candidate.is_file():
-            ctypes.CDLL(str(candidate), mode=ctypes.RTLD_GLOBAL)
-            return
+        if (folder / "libtbb.so.12").is_file():
+            return folder
     if ctypes.util.find_library("tbb") is None:
         raise ImportError("ecos needs libtbb.so.12: pip install tbb (or apt-get install libtbb12)")
+    return None
+
+
+def load_tbb() -> None:
+    """Make ``libtbb.so.12`` loadable for ecos's library (:func:`tbb_folder`): PyPI's copy,
+    loaded first by its full path, is found by the library; a system copy needs nothing."""
+    import ctypes
+
+    folder = tbb_folder()
+    if folder is not None:
+        ctypes.CDLL(str(folder / "libtbb.so.12"), mode=ctypes.RTLD_GLOBAL)
 
 
 def run_cofmupy(
