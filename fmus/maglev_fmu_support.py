@@ -639,34 +639,14 @@ class MaglevSlave(Fmi2Slave):
         plan = self._set_plans.get(key, False)
         if plan is False:
             groups = group_plan(vrs, self._in_slot)
-            if groups is not None:  # with the group's signal, whether it is its value, and whether whole
+            if groups is not None:  # with whether each group is its whole input array
                 n = {a: len(self._input_array(a)) for a, _, _ in groups}
-                groups = [
-                    (a, i, w, self._signal_of.get(a), a in self._signals, isinstance(i, slice) and (i.start, i.stop) == (0, n[a]))
-                    for a, i, w in groups
-                ]
+                groups = [(a, i, w, isinstance(i, slice) and (i.start, i.stop) == (0, n[a])) for a, i, w in groups]
             plan = self._set_plans[key] = groups
         if plan is None:
             return super().set_real(vrs, values)
         vals = np.asarray(values, dtype=float)
-        changed = set()
-        t = self._t
-        for array, idx, pos, signal, is_value, whole in plan:
-            new = vals[pos]
-            if signal is None or signal.time == t:  # a held input, or a signal set at this time already
-                target = self._input_array(array)
-                if target[idx].tobytes() != new.tobytes():
-                    target[idx] = new
-                    changed.add(array)
-            elif is_value:  # a value set at a new time (the usual case)
-                self._input_array(array)[idx] = new
-                if whole:
-                    signal.time = t
-                else:
-                    signal.set_at(t, idx, whole)
-                changed.add(array)
-            elif self._store_inputs(array, idx, new, whole):  # a rate of a signal set before now
-                changed.add(array)
+        changed = {array for array, idx, pos, whole in plan if self._store_inputs(array, idx, vals[pos], whole)}
         if changed:
             self.inputs_changed(changed)
 
