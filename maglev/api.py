@@ -69,10 +69,7 @@ def _with_options(
 
 
 def _engine(engine: str | None, cosim_options: dict[str, Any]) -> str:
-    name = engine or _engines.default_engine()
-    available = _engines.available()
-    if name not in available:
-        raise ScenarioError(f"engine {name!r} is not available; choose one of {sorted(available)}")
+    name = _engines.resolve(engine)
     given = [k for k, v in cosim_options.items() if v is not None]
     if given and name != "cosim":
         raise ScenarioError(f"{', '.join(given)}: co-simulation options; engine {name!r} does not use them")
@@ -256,7 +253,7 @@ def sweep(
     with ``parquet`` also ``sweep.parquet``), resumed when run again; default a temporary
     folder, removed afterwards. ``workers``: processes (default all cores, 1 = this process).
     """
-    from orchestrator.sweep import expand_runs, run_sweep, sweep_frame, sweep_rows
+    from orchestrator.sweep import expand_runs, run_sweep, sweep_frame
 
     definition = _sweep_of(path_or_grid, base, zipped, name)
     name = _engine(engine or definition.engine, {})
@@ -268,10 +265,12 @@ def sweep(
     with tempfile.TemporaryDirectory(prefix="maglev-sweep-") if out is None else nullcontext(out) as folder:
         executor = _executor(workers, scheduler)
         try:
-            run_sweep(definition, Path(folder), engine=name, executor=executor, progress=_progress(progress), parquet=parquet)
+            table = run_sweep(
+                definition, Path(folder), name, executor, progress=_progress(progress), parquet=parquet, specs=specs
+            )
         finally:
             executor.shutdown(wait=False, cancel_futures=True)
-        frame = sweep_frame(*sweep_rows(Path(folder), specs, definition.parameter_keys))
+        frame = sweep_frame(*table)
     frame.attrs.update(sweep=definition.name, out_dir=None if out is None else str(out))
     return frame
 
@@ -285,14 +284,14 @@ def stability(
     scheduler: str | None = None,
     progress: bool | None = None,
 ):
-    """Run a stability study (a sweep file with ``[bisect]``) and return one row per case:
+    """Run a stability study (a sweep file with ``[bisect]``, or its loaded ``Sweep``) and return one row per case:
     its parameters, ``result``, ``last_stable`` and ``first_diverged`` (a pandas DataFrame).
     ``out`` as for :func:`sweep` (``stability.csv``, ``stability.json``, the runs)."""
     import pandas as pd
 
-    from orchestrator.sweep import load_sweep, run_stability
+    from orchestrator.sweep import run_stability
 
-    definition = load_sweep(path)
+    definition = _sweep_of(path, None, None, None)
     name = _engine(engine or definition.engine, {})
     if out is not None:
         prepare_output_dir(out, "out")

@@ -192,7 +192,7 @@ def cmd_stability(args: argparse.Namespace) -> int:
     out = _sweep_out(args, definition.name)
     print(f"maglev: stability {definition.name}: {describe_scan(definition)}", file=sys.stderr)
     table = _api().stability(
-        args.sweep, out=out, engine=args.engine, workers=args.workers, scheduler=args.scheduler, progress=not args.quiet
+        definition, out=out, engine=args.engine, workers=args.workers, scheduler=args.scheduler, progress=not args.quiet
     )
     key = parse_bisect(definition.bisect).key
     for case_id, row in table.iterrows():
@@ -350,7 +350,9 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--parquet", action="store_true", help="also write sweep.parquet (needs pyarrow)")
     sweep.set_defaults(func=cmd_sweep)
 
-    stability = sub.add_parser("stability", help="bisect the speed at which each case first diverges (stability map)")
+    stability = sub.add_parser(
+        "stability", help="the smallest value of a scenario key (speed, roughness, ...) at which each case diverges"
+    )
     stability.add_argument(
         "sweep",
         nargs="?",

@@ -28,6 +28,15 @@ def default_engine() -> str:
     return "cosim" if "cosim" in available() else "monolithic"
 
 
+def resolve(engine: str | None) -> str:
+    """The engine ``engine`` names (None: :func:`default_engine`), checked to be available."""
+    name = engine or default_engine()
+    engines = available()
+    if name not in engines:
+        raise ScenarioError(f"engine {name!r} is not available; choose one of {sorted(engines)}")
+    return name
+
+
 def check(scenario: Scenario, engine: str) -> None:
     """Refuse what ``engine`` cannot do or would ignore: a monolithic engine runs the equations
     of UTM-01 and the PID only (a user's controller FMU is refused, saying what to run
@@ -41,12 +50,9 @@ def check(scenario: Scenario, engine: str) -> None:
 
 def run(scenario: Scenario, engine: str | None = None, progress: bool | None = None) -> RunResult:
     """Run ``scenario`` with ``engine`` (default: co-simulation when available)."""
-    engines = available()
-    name = engine or default_engine()
-    if name not in engines:
-        raise ScenarioError(f"engine {name!r} is not available; choose one of {sorted(engines)}")
+    name = resolve(engine)
     check(scenario, name)
-    return engines[name](scenario, progress=progress)
+    return available()[name](scenario, progress=progress)
 
 
 def describe(scenario: Scenario, engine: str) -> str:
@@ -60,7 +66,7 @@ def describe(scenario: Scenario, engine: str) -> str:
     if engine == "cosim":
         cfg = scenario.values["cosim"]
         h = cfg["macro_step_s"]
-        n = max(1, int(round(scenario.duration_s / h)))
+        n = scenario.steps_of(h)
         passes = f", {cfg['iterations']} corrector pass{'es' if cfg['iterations'] > 1 else ''}" if cfg["iterations"] else ""
         return f"{head}, {n} macro steps of {h * 1e3:g} ms ({cfg['scheme']}{passes}), controller {controller}"
     if engine == "monolithic-adaptive":

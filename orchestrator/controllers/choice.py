@@ -97,34 +97,32 @@ def model_parameters(model: ControllerModel) -> dict[str, Parameter]:
     return out
 
 
-_FMU_PARAMETERS: dict[tuple[str, int, int], dict[str, Parameter]] = {}
+_DESCRIPTIONS: dict[tuple[str, int, int], Any] = {}  # (path, mtime, size) -> model description
 
 
 def fmu_description(path: Path) -> Any:
-    """fmpy's model description of an FMU file; a ScenarioError if it is not a readable FMU."""
+    """fmpy's model description of an FMU file, read once per file version; a ScenarioError
+    if it is not a readable FMU."""
     from fmpy import read_model_description
 
-    try:
-        return read_model_description(str(path))
-    except Exception as exc:  # noqa: BLE001 - any unreadable FMU is a user error here
-        raise ScenarioError(f"[cosim] controller_fmu: {path.name} is not a readable FMU: {exc}") from None
+    stat = path.stat()
+    key = (str(path.resolve()), stat.st_mtime_ns, stat.st_size)
+    if key not in _DESCRIPTIONS:
+        try:
+            _DESCRIPTIONS[key] = read_model_description(str(path))
+        except Exception as exc:  # noqa: BLE001 - any unreadable FMU is a user error here
+            raise ScenarioError(f"[cosim] controller_fmu: {path.name} is not a readable FMU: {exc}") from None
+    return _DESCRIPTIONS[key]
 
 
 def fmu_parameters(path: Path) -> dict[str, Parameter]:
     """The settable parameters of the FMU at ``path`` (causality parameter, by its
-    modelDescription), read once per file version."""
-    stat = path.stat()
-    key = (str(path.resolve()), stat.st_mtime_ns, stat.st_size)
-    found = _FMU_PARAMETERS.get(key)
-    if found is None:
-        md = fmu_description(path)
-        found = {
-            v.name: Parameter(v.name, v.type, v.start)
-            for v in md.modelVariables
-            if v.causality == "parameter" and v.variability in ("fixed", "tunable")
-        }
-        _FMU_PARAMETERS[key] = found
-    return found
+    modelDescription)."""
+    return {
+        v.name: Parameter(v.name, v.type, v.start)
+        for v in fmu_description(path).modelVariables
+        if v.causality == "parameter" and v.variability in ("fixed", "tunable")
+    }
 
 
 def describe(parameters: dict[str, Parameter]) -> str:
@@ -235,16 +233,9 @@ def fmu_parameter_values(scenario: Scenario) -> dict[str, Any]:
     return values
 
 
-_GUIDS: dict[tuple[str, int, int], str] = {}
-
-
 def fmu_guid(path: Path) -> str:
-    """The GUID of the FMU at ``path``, read once per file version."""
-    stat = path.stat()
-    key = (str(path.resolve()), stat.st_mtime_ns, stat.st_size)
-    if key not in _GUIDS:
-        _GUIDS[key] = fmu_description(path).guid
-    return _GUIDS[key]
+    """The GUID of the FMU at ``path``."""
+    return fmu_description(path).guid
 
 
 def label(scenario: Scenario) -> str:

@@ -9,14 +9,13 @@ from pathlib import Path
 from typing import Any
 
 from orchestrator.files import write_atomic
-from orchestrator.scenario import ScenarioError
 from orchestrator.sweep.definition import RunSpec, Sweep, expand_runs
 from orchestrator.sweep.executors import execute_runs, make_executor
 from orchestrator.sweep.store import (
     is_done,
     json_bytes,
-    read_summary,
     sweep_manifest,
+    sweep_rows,
     write_run_result,
     write_sweep_csv,
     write_sweep_parquet,
@@ -60,8 +59,11 @@ def run_sweep(
     executor: Executor | None = None,
     progress: bool = True,
     parquet: bool = False,
-) -> list[dict[str, Any]]:
-    """Run every not-yet-done run of ``sweep`` into ``out_dir``; return all summaries.
+    specs: list[RunSpec] | None = None,
+) -> tuple[list[str], list[dict[str, Any]]]:
+    """Run every not-yet-done run of ``sweep`` into ``out_dir``; return the sweep table
+    ``(columns, rows)`` (:func:`orchestrator.sweep.store.sweep_rows`). ``specs``: the runs of
+    ``expand_runs(sweep, engine)`` when the caller has made them already.
 
     Writes ``sweep.json`` (what the sweep is), the runs as they finish, then ``sweep.csv``
     (with ``parquet`` also ``sweep.parquet``), also after an interruption, with the runs
@@ -69,11 +71,9 @@ def run_sweep(
     """
     from orchestrator import engines
 
-    engine = engine or sweep.engine or engines.default_engine()
-    if engine not in engines.available():
-        raise ScenarioError(f"engine {engine!r} is not available; choose one of {sorted(engines.available())}")
+    engine = engines.resolve(engine or sweep.engine)
     out_dir = Path(out_dir)
-    specs = expand_runs(sweep, engine)
+    specs = expand_runs(sweep, engine) if specs is None else specs
     write_atomic(out_dir / "sweep.json", json_bytes(sweep_manifest(sweep, engine, specs)))
     pending = [s for s in specs if not is_done(out_dir, s)]
     own_executor = executor is None
@@ -96,9 +96,10 @@ def run_sweep(
         bar.close()
         if own_executor:
             executor.shutdown(wait=True, cancel_futures=True)
-        write_sweep_csv(out_dir, specs, sweep.parameter_keys)
+        table = sweep_rows(out_dir, specs, sweep.parameter_keys)
+        write_sweep_csv(out_dir, table)
         if parquet:
-            write_sweep_parquet(out_dir, specs, sweep.parameter_keys)
+            write_sweep_parquet(out_dir, table, sweep.parameter_keys)
     if progress:
         skipped = len(specs) - len(pending)
         done = ", ".join(f"{n} {status}" for status, n in counts.items())
@@ -106,4 +107,4 @@ def run_sweep(
             f"sweep {sweep.name}: {len(specs)} runs ({skipped} already done; now {done}) in "
             f"{time.perf_counter() - started:.1f} s -> {out_dir / 'sweep.csv'}"
         )
-    return [read_summary(out_dir, s.run_id) or {"run_id": s.run_id, "status": "error"} for s in specs]
+    return table

@@ -196,9 +196,7 @@ def run_stability(
     reused when the study is run again."""
     from orchestrator import engines
 
-    engine = engine or sweep.engine or engines.default_engine()
-    if engine not in engines.available():
-        raise ScenarioError(f"engine {engine!r} is not available; choose one of {sorted(engines.available())}")
+    engine = engines.resolve(engine or sweep.engine)
     out_dir = Path(out_dir)
     cases = stability_cases(sweep, engine, out_dir)
     settings = parse_bisect(sweep.bisect)

@@ -101,9 +101,10 @@ def sweep_rows(out_dir: Path, specs: list[RunSpec], parameter_keys: list[str]) -
     return columns, [{k: row.get(k) for k in columns} for row in rows]
 
 
-def write_sweep_csv(out_dir: Path, specs: list[RunSpec], parameter_keys: list[str]) -> Path:
-    """``OUT/sweep.csv``: the sweep table (:func:`sweep_rows`), empty cells for null."""
-    columns, rows = sweep_rows(out_dir, specs, parameter_keys)
+def write_sweep_csv(out_dir: Path, table: tuple[list[str], list[dict[str, Any]]]) -> Path:
+    """``OUT/sweep.csv``: the sweep table ``(columns, rows)`` of :func:`sweep_rows`, empty
+    cells for null."""
+    columns, rows = table
     text = io.StringIO()
     writer = csv.DictWriter(text, fieldnames=columns, extrasaction="ignore", lineterminator="\n")
     writer.writeheader()
@@ -127,9 +128,9 @@ def sweep_frame(columns: list[str], rows: list[dict[str, Any]]):
     return frame.set_index("run_id")
 
 
-def write_sweep_parquet(out_dir: Path, specs: list[RunSpec], parameter_keys: list[str]) -> Path:
+def write_sweep_parquet(out_dir: Path, table: tuple[list[str], list[dict[str, Any]]], parameter_keys: list[str]) -> Path:
     """``OUT/sweep.parquet``: the table of ``sweep.csv`` with typed columns (pyarrow)."""
-    columns, rows = sweep_rows(out_dir, specs, parameter_keys)
+    columns, rows = table
     path = Path(out_dir) / "sweep.parquet"
     write_atomic(path, parquet_bytes(sweep_frame(columns, rows).reset_index(), {"parameter_keys": parameter_keys}))
     return path
