@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from orchestrator.files import write_text_atomic
-from orchestrator.results import FIGURE_SIZE, RunResult, draw_timeseries, plot_timeseries
+from orchestrator.results import RunResult, plot_timeseries
 
 # response -> channel of RunResult.channels
 COMPARED = {
@@ -93,8 +93,7 @@ class Comparison:
         return next((s for s in statuses if s != "ok"), "ok")
 
     def to_dataframe(self):
-        """Both summaries side by side (one row per summary key, one column per run) and
-        ``difference_rel_peak`` of the compared responses."""
+        """Both summaries side by side (one row per summary key, one column per run)."""
         import pandas as pd
 
         frame = pd.DataFrame(
@@ -105,11 +104,7 @@ class Comparison:
 
     def plot(self):
         """The Fig. 7 panels of both runs (the reference underneath), a matplotlib Figure."""
-        import matplotlib.pyplot as plt
-
-        fig = plt.figure(figsize=FIGURE_SIZE)
-        draw_timeseries(fig, [self.reference, self.other], [self.reference_label, self.other_label])
-        return fig
+        return self.reference.plot([self.other], [self.reference_label, self.other_label])
 
     def save(self, out_dir: Path | str) -> dict[str, Any]:
         """Write ``compare.png`` and, last, ``compare.json`` into ``out_dir``; returns the report."""

@@ -176,12 +176,14 @@ def run_ecos(ssp: Path | str, stop_time_s: float, step_s: float) -> dict[str, np
     load_tbb()
     from ecospy import EcosLib, EcosSimulation
 
+    from orchestrator.ssp import PARAMETER_SET
+
     EcosLib.set_log_level("warn")
     n = n_steps(stop_time_s, step_s)
     out = _record_arrays(n)
     sim = EcosSimulation(ssp_path=str(ssp), step_size=step_s)
     try:
-        if not sim.init(parameter_set="scenario"):
+        if not sim.init(parameter_set=PARAMETER_SET):
             raise RuntimeError(f"ecos: init failed: {EcosLib.get_last_error()}")
         for k in range(n):
             sim.step(1)
@@ -221,6 +223,8 @@ def run_ecos_cli(ssp: Path | str, stop_time_s: float, step_s: float) -> dict[str
     may drop the tool's execute bit, so a copy is run."""
     import shutil
 
+    from orchestrator.ssp import PARAMETER_SET
+
     tool, tbb = ecos_tool()
     n = n_steps(stop_time_s, step_s)
     with tempfile.TemporaryDirectory(prefix="maglev-ecos-cli-") as tmp:
@@ -233,7 +237,7 @@ def run_ecos_cli(ssp: Path | str, stop_time_s: float, step_s: float) -> dict[str
         if tbb is not None:
             env["LD_LIBRARY_PATH"] = str(tbb)
         cmd = [str(exe), "simulate", "--path", archive.name, "--stopTime", repr(n * step_s), "--stepSize", repr(step_s)]
-        cmd += ["--parameterSet", "scenario", "--noParallel", "--logLevel", "warn"]
+        cmd += ["--parameterSet", PARAMETER_SET, "--noParallel", "--logLevel", "warn"]
         proc = subprocess.run(cmd, cwd=tmp, env=env, capture_output=True, text=True, timeout=1800, stdin=subprocess.DEVNULL)
         record = Path(tmp) / "system.csv"
         if proc.returncode != 0 or not record.is_file():

@@ -9,7 +9,7 @@ how outputs connect to inputs by variable name. The master
    dependencies (``ModelStructure``), so that every output is read only after the inputs
    it depends on directly have been set (this system has no algebraic loop; a loop is
    reported as an error);
-3. steps all units with one of two schemes:
+3. steps all units with one of three schemes:
 
    * ``jacobi``: every unit steps from the same consistent point, with the inputs it got
      there and the rates exchanged with them (the FMUs' rate outputs, secants of their
@@ -18,8 +18,7 @@ how outputs connect to inputs by variable name. The master
    * ``gauss-seidel``: the units step one after the other (guideway, vehicle, controller);
      a unit that steps after its source receives, for every input that has a rate input,
      the secant rate ``(u(t+h) - u(t)) / h`` of its source's new output, so it follows the
-     source's actual path through the step instead of an extrapolation.
-
+     source's actual path through the step instead of an extrapolation;
    * ``jacobi-plain``: Jacobi as generic fixed-step masters do it (fmpy's SSP simulator,
      libcosim): after the step every output is read at once and only then written to the
      inputs, so outputs with direct feedthrough (the vehicle's ``acc``, ``gap`` and forces
@@ -139,31 +138,25 @@ class CoSimulation:
             for tr in self.plan
         ]
 
-    def _set_secant_rates(
-        self, start_values: dict[int, np.ndarray], end_values: dict[int, np.ndarray], h: float, dst: str | None
-    ) -> None:
-        for n, tr in enumerate(self.plan):
-            if (dst is not None and tr.dst != dst) or not tr.secant_dst_refs or n not in end_values:
-                continue
-            rate = (end_values[n] - start_values[n])[tr.rate_index] / h
-            self.units[tr.dst].set(tr.secant_dst_refs, rate)
-        for n, tr in enumerate(self.plan):  # inputs without a rate input: the mean over the step
-            if tr.held_dst_refs and n in end_values and (dst is None or tr.dst == dst):
-                self.units[tr.dst].set(tr.held_dst_refs, 0.5 * (end_values[n] + start_values[n])[tr.held_index])
+    def _set_secant_rates(self, start_values: dict[int, np.ndarray], end_values: dict[int, np.ndarray], h: float) -> None:
+        """For every transfer in ``end_values``: the secant rates over the step of the inputs
+        that have a rate input, the mean over the step of those that have none."""
+        for n, end in end_values.items():
+            tr = self.plan[n]
+            if tr.secant_dst_refs:
+                self.units[tr.dst].set(tr.secant_dst_refs, (end - start_values[n])[tr.rate_index] / h)
+            if tr.held_dst_refs:
+                self.units[tr.dst].set(tr.held_dst_refs, 0.5 * (end + start_values[n])[tr.held_index])
 
     def exchange_after_step(self) -> None:
         """The ``jacobi-plain`` exchange: read every connected output first, then set the
-        inputs (no output is re-read after its own inputs change)."""
-        snapshot = []
-        for tr in self.plan:
-            src = self.units[tr.src]
-            snapshot.append((tr, src.get(tr.src_refs), src.get(tr.rate_src_refs)))
-        for tr, values, rates in snapshot:
-            dst = self.units[tr.dst]
-            dst.set(tr.dst_refs, values)
-            dst.set(tr.rate_dst_refs, rates)
-            dst.set(tr.zero_refs, np.zeros(len(tr.zero_refs)))
-        self._last_exchange = {n: values for n, (_tr, values, _r) in enumerate(snapshot)}
+        inputs (no output is re-read after its own inputs change); the same getReal and setReal
+        per transfer as :meth:`exchange`."""
+        units = self.units
+        read = [units[tr.src].get(get_refs) for tr, get_refs, _set_refs, _n_moved, _n_set in self._batches]
+        for (tr, _get_refs, set_refs, n_moved, n_set), got in zip(self._batches, read):
+            units[tr.dst].set(set_refs, transfer_values(got, n_moved, n_set))
+        self._last_exchange = {n: got[: len(b[0].src_refs)] for n, (b, got) in enumerate(zip(self._batches, read))}
         self._fresh = False  # the sample plan assumes a consistent-point exchange
 
     def communication_point(self, first: bool) -> Sample:
@@ -198,7 +191,7 @@ class CoSimulation:
             for name, unit in self.units.items():
                 unit.set_state(states[name])
             self.exchange()  # back at t: the same values as start_values
-            self._set_secant_rates(start_values, end_values, h, None)
+            self._set_secant_rates(start_values, end_values, h)
             failed = self._pass(t, h, start_values, first=False)
         self.t = t + h
         return failed
@@ -248,19 +241,18 @@ class CoSimulation:
         schedule = []
         for i, name in enumerate(order):
             before = set(order[:i])
-            takes = [(n, b[2], b[3], b[4]) for n, b in enumerate(self._batches) if b[0].dst == name and b[0].src in before]
-            reads = []
+            takes, means, reads = [], [], []
+            for n, (tr, _get_refs, set_refs, n_moved, n_set) in enumerate(self._batches):
+                if tr.dst == name and tr.src in before:
+                    takes.append((n, set_refs, n_moved, n_set))
+                    if tr.held_dst_refs:
+                        means.append((n, tuple(tr.held_dst_refs), np.array(tr.held_index, dtype=np.intp)))
             for n, (tr, get_refs, _set_refs, _n_moved, _n_set) in enumerate(self._batches):
                 if tr.src == name and tr.dst != name and tr.dst not in before:
                     secant = None
                     if tr.secant_dst_refs:
                         secant = (self.units[tr.dst], tuple(tr.secant_dst_refs), np.array(tr.rate_index, dtype=np.intp))
                     reads.append((n, get_refs, len(tr.src_refs), secant))
-            means = [
-                (n, tuple(b[0].held_dst_refs), np.array(b[0].held_index, dtype=np.intp))
-                for n, b in enumerate(self._batches)
-                if b[0].dst == name and b[0].src in before and b[0].held_dst_refs
-            ]
             schedule.append((name, self.units[name], takes, reads, i == len(order) - 1, means))
         return schedule
 
@@ -371,7 +363,7 @@ def run_cosim(
     h = macro_step_s or cfg["macro_step_s"]
     iterations = cfg["iterations"] if iterations is None else iterations
     system = system or system_for_scenario(scenario)
-    n = max(1, int(round(scenario.duration_s / h)))
+    n = scenario.steps_of(h)
     t_wall = _time.perf_counter()
     x_start, speed = scenario.start_x_m, scenario.speed_m_s  # derived once, not per step
     z0 = scenario.vehicle_params().nominal_gap_m

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from fmus.guideway import maglev_guideway_model as gw
+from fmus.vehicle.maglev_vehicle_model import VehicleParams
 from orchestrator.coupled import Sample
 from orchestrator.files import parquet_bytes, write_atomic, write_text_atomic
 from orchestrator.scenario import Scenario
@@ -254,7 +255,7 @@ def summarize(result: RunResult) -> dict[str, Any]:
     if result.divergence is not None and result.divergence.reason == "contact":
         out["airgap_dev_min_mm"] = -vp.nominal_gap_m * 1e3  # the gap closed; the sample past it is not physical
     out.update(_comfort(result.time[:n_valid], ch["carbody_acc"]))
-    if _daf_defined(result, n_valid, out["deflection_max_mm"]):
+    if _daf_defined(result, gp, vp, n_valid, out["deflection_max_mm"]):
         static_defl, static_moment = gw.static_midspan_response(vp.matrices.magnet_x_m, vp.static_magnet_force_n, gp)
         out["daf_deflection"] = float(np.nanmax(ch["deflection_mid"]) / static_defl)
         out["daf_moment"] = float(np.nanmax(ch["moment_mid"]) / static_moment)
@@ -274,14 +275,16 @@ def summarize(result: RunResult) -> dict[str, Any]:
     return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in out.items()}
 
 
-def _daf_defined(result: RunResult, n_valid: int, deflection_max_mm: float | None) -> bool:
+def _daf_defined(
+    result: RunResult, gp: gw.GuidewayParams, vp: VehicleParams, n_valid: int, deflection_max_mm: float | None
+) -> bool:
     """A DAF needs an elastic girder, the whole vehicle across the monitored span, enough
-    samples while it was on the span, and some downward deflection to divide."""
+    samples while it was on the span, and some downward deflection to divide (``gp``, ``vp``:
+    the run's guideway and vehicle parameters)."""
     sc = result.scenario
-    gp = sc.guideway_params()
     if gp.rigid or deflection_max_mm is None or deflection_max_mm <= 0.0 or n_valid == 0:
         return False
-    x_magnets = sc.vehicle_params().matrices.magnet_x_m
+    x_magnets = vp.matrices.magnet_x_m
     car = sc.start_x_m + sc.speed_m_s * result.time[:n_valid]
     span_start, span_end = gp.monitor_span * gp.span_length_m, (gp.monitor_span + 1) * gp.span_length_m
     rear = car[-1] + float(x_magnets.min())
@@ -429,9 +432,6 @@ def write_figure(fig: Any, path: Path, dpi: int = 110) -> None:
 def plot_timeseries(results: list[RunResult], path: Path, labels: list[str] | None = None) -> None:
     """Write the panels of :func:`draw_timeseries` to the PNG file ``path``."""
     write_figure(timeseries_figure(results, labels), path)
-
-
-RUN_FILES = ("timeseries.csv", "timeseries.png", "summary.json")  # what `maglev run` writes (summary last)
 
 
 def write_run_outputs(result: RunResult, out_dir: Path, parquet: bool = False) -> dict[str, Any]:

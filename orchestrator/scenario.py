@@ -326,7 +326,11 @@ class Scenario:
 
     @property
     def n_steps(self) -> int:
-        return max(1, int(round(self.duration_s / self.time_step_s)))
+        return self.steps_of(self.time_step_s)
+
+    def steps_of(self, step_s: float) -> int:
+        """How many fixed steps of ``step_s`` [s] make the run (at least one)."""
+        return max(1, int(round(self.duration_s / step_s)))
 
     @property
     def em_model(self) -> str:
@@ -378,14 +382,6 @@ class Scenario:
                 mass_per_length_kg_m=g["mass_t_per_m"] * 1000.0, first_frequency_hz=g["first_frequency_hz"], **common
             )
         return GuidewayParams.from_deflection_ratio(g["deflection_ratio"], **common)
-
-    def controller_params(self) -> Any:
-        """The parameters of the controller's model (UTM-01's ``ControllerParams`` or the PID's
-        ``PidParams``) with ``[cosim.controller_parameters]``; a ScenarioError for a user's FMU,
-        which has no model here (orchestrator.controllers.choice)."""
-        from orchestrator.controllers.choice import model_values
-
-        return model_values(self)
 
     def irregularity_samples(self) -> tuple[np.ndarray, np.ndarray, float]:
         """``(x [m], z_r [m], scale)`` of the profile (scale includes the KIMM factor)."""

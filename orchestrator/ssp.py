@@ -31,7 +31,7 @@ import numpy as np
 
 from orchestrator.fmu_unit import CosimError
 from orchestrator.scenario import Scenario
-from orchestrator.system import SystemDescription, system_for_scenario
+from orchestrator.system import SystemDescription, array_names, system_for_scenario
 
 NS = {
     "ssd": "http://ssp-standard.org/SSP1/SystemStructureDescription",
@@ -44,13 +44,15 @@ PARAMETER_SET = "scenario"  # the name of the scenario's ssv:ParameterSet in eve
 SSV_TYPES = {"Real": "Real", "Integer": "Integer", "Boolean": "Boolean", "String": "String", "Enumeration": "Integer"}
 
 
-def _n(name: str, n: int) -> list[str]:
-    return [f"{name}[{i + 1}]" for i in range(n)]
-
-
 # Responses recorded besides the coupling signals (unconnected output Connectors).
 MONITORED: dict[str, list[str]] = {
-    "vehicle": [*_n("airgap", 16), "carbody_acc", "carbody_pitch_acc", *_n("bogie_acc", 4), *_n("current", 8)],
+    "vehicle": [
+        *array_names("airgap", 16),
+        "carbody_acc",
+        "carbody_pitch_acc",
+        *array_names("bogie_acc", 4),
+        *array_names("current", 8),
+    ],
     "guideway": ["deflection_mid", "moment_mid"],
     "controller": [],
 }
@@ -246,10 +248,8 @@ def with_start_values(
     import io
     import json
 
-    for key in values:
-        v = described.variables.get(key)
-        if v is None or v.causality != "parameter":
-            raise CosimError(f"{described.name} ({fmu.name}): has no parameter {key!r} (value {values[key]!r})")
+    # every key is a parameter of the FMU: system_structure has checked them
+    texts = {key: _ssv_value(described.variables[key], value)[1] for key, value in values.items()}
     buffer = io.BytesIO()
     with zipfile.ZipFile(fmu) as src, zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED) as dst:
         names = src.namelist()
@@ -257,7 +257,7 @@ def with_start_values(
         for item in src.infolist():
             data = src.read(item.filename)
             if item.filename == "modelDescription.xml":
-                data = _start_values_xml(data, values, experiment)
+                data = _start_values_xml(data, texts, experiment)
             if item.filename != "resources/start_values.json":
                 dst.writestr(item, data)
         if ours and values:
@@ -271,26 +271,18 @@ def _typed(variable: Any, value: Any) -> Any:
     return {"Real": float, "Integer": int, "Enumeration": int, "Boolean": bool}.get(variable.type, str)(value)
 
 
-def _start_values_xml(xml: bytes, values: dict[str, Any], experiment: tuple[float, float] | None = None) -> bytes:
-    """modelDescription.xml with ``start`` of the variables named in ``values`` replaced (and
-    the DefaultExperiment's stop time and step, if ``experiment`` is given)."""
+def _start_values_xml(xml: bytes, texts: dict[str, str], experiment: tuple[float, float] | None = None) -> bytes:
+    """modelDescription.xml with ``start`` of the variables named in ``texts`` replaced by
+    those texts (:func:`_ssv_value`'s), and the DefaultExperiment's stop time and step, if
+    ``experiment`` is given."""
     root = ET.fromstring(xml)
     default = root.find("DefaultExperiment")
     if experiment is not None and default is not None:
         default.set("stopTime", repr(float(experiment[0])))
         default.set("stepSize", repr(float(experiment[1])))
     for sv in root.find("ModelVariables"):
-        if sv.get("name") in values:
-            value, kind = values[sv.get("name")], sv[0]
-            if kind.tag == "Boolean":
-                text = "true" if value else "false"
-            elif kind.tag == "Real":
-                text = repr(float(value))
-            elif kind.tag in ("Integer", "Enumeration"):
-                text = str(int(value))
-            else:
-                text = str(value)
-            kind.set("start", text)
+        if sv.get("name") in texts:
+            sv[0].set("start", texts[sv.get("name")])
     return ET.tostring(root, encoding="UTF-8", xml_declaration=True)
 
 
@@ -326,7 +318,7 @@ def run_outputs_after_step(
 
     Per step: every unit steps with the inputs it has; then every connected output is read
     (outputs with direct feedthrough still see the *old* inputs) and only then written to
-    the inputs. Rate outputs are plain connections. ``record`` maps a unit to output names
+    the inputs. Rate and preview outputs are plain connections. ``record`` maps a unit to output names
     read after each step. Returns ``{"time": (n,), "unit.var": (n,)}`` for t = h .. n h.
     ``integer_ns_clock``: communication times as libcosim makes them (``k * h_ns / 1e9``
     from integer nanoseconds) instead of ``k * h``; they differ in the last bit, which

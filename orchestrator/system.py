@@ -68,7 +68,7 @@ def array_names(name: str, n: int) -> list[str]:
     return [f"{name}[{i + 1}]" for i in range(n)]
 
 
-def default_connections(controller_rates: bool = True) -> list[Connection]:
+def default_connections() -> list[Connection]:
     """The wiring of docs/interface.md: surface -> vehicle -> controller -> vehicle -> guideway."""
     conns: list[Connection] = []
     for point, n in (("magnet", N_MAGNETS), ("sensor", N_CIRCUITS)):
@@ -79,12 +79,8 @@ def default_connections(controller_rates: bool = True) -> list[Connection]:
         conns.append(Connection("vehicle", v, "guideway", v, rate=r, rate_src=r))
     for i in range(N_CIRCUITS):
         acc, gap = f"acc[{i + 1}]", f"gap[{i + 1}]"
-        if controller_rates:
-            conns.append(Connection("vehicle", acc, "controller", acc, rate=f"acc_rate[{i + 1}]", rate_src=f"acc_rate[{i + 1}]"))
-            conns.append(Connection("vehicle", gap, "controller", gap, rate=f"gap_rate[{i + 1}]", rate_src=f"gap_rate[{i + 1}]"))
-        else:
-            conns.append(Connection("vehicle", acc, "controller", acc))
-            conns.append(Connection("vehicle", gap, "controller", gap))
+        conns.append(Connection("vehicle", acc, "controller", acc, rate=f"acc_rate[{i + 1}]", rate_src=f"acc_rate[{i + 1}]"))
+        conns.append(Connection("vehicle", gap, "controller", gap, rate=f"gap_rate[{i + 1}]", rate_src=f"gap_rate[{i + 1}]"))
         # The voltage is held through a step (its rate input is set only by corrector passes, to
         # the secant of the last pass). Extrapolating it with the controller's voltage_rate
         # makes the loop unstable: a generic Jacobi at 1 ms (spectral radius 1.23), our

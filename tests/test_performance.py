@@ -316,7 +316,7 @@ def test_cosim_batched_exchange_matches_the_straightforward_one(monkeypatch: pyt
                 for n, tr in enumerate(self.plan):
                     if tr.src == name and tr.dst not in stepped:
                         end[n] = self.units[name].get(tr.src_refs)
-                self._set_secant_rates(start_values, end, h, None)
+                self._set_secant_rates(start_values, end, h)
             return None
 
     fast_get = fmu_unit.FmuUnit.get
