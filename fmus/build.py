@@ -78,11 +78,18 @@ class FmuSpec:
     @property
     def support_module(self) -> str:
         """The name of the support module inside this FMU, e.g. ``maglev_vehicle_fmu_support``."""
-        return f"{self.name}_fmu_support"
+        return self.shared_name(SUPPORT)
 
     def shared_name(self, module: Path) -> str:
         """The name of a shared module inside this FMU, e.g. ``maglev_controller_fmu_channels``."""
         return self.name + SHARED_SUFFIX[module.stem]
+
+    @property
+    def module_names(self) -> set[str]:
+        """The top-level modules pythonfmu imports from this FMU: its script, its model and the
+        shared modules under their names in this FMU (no other FMU may use them, pythonfmu
+        issue 228)."""
+        return {self.script.stem, self.model.stem, *map(self.shared_name, self.shared)}
 
     @property
     def sources(self) -> list[Path]:
@@ -463,7 +470,7 @@ def build_fmu(key: str, out_dir: Path) -> Path:
         # modules from the staging folder: forget them, so that FMUs loaded later in this
         # process import their own copies from their resources (pythonfmu issue 228).
         sys.path[:] = saved_path
-        for name in {spec.script.stem, spec.model.stem, *map(spec.shared_name, spec.shared)} - loaded:
+        for name in spec.module_names - loaded:
             sys.modules.pop(name, None)
     return target
 

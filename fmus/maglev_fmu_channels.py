@@ -111,7 +111,6 @@ def advance(x: np.ndarray, y: np.ndarray, ydot: np.ndarray, disc: Discretised) -
     return x @ disc.Phi.T + y @ disc.Gamma0.T + ydot @ disc.Gamma1.T
 
 
-
 # --- eight linear controller channels ------------------------------------------------------------
 CONTROLLER_INPUTS = (  # (name, unit, description, the input it is the rate of)
     ("acc", "m/s2", "absolute sensor acceleration, down +", ""),
@@ -184,8 +183,8 @@ class ChannelController(support.MaglevSlave):
         try:
             self._params()
         except ValueError as exc:
-            return str(exc).split("; ") + self.rate_outputs_problems()
-        return self.rate_outputs_problems()
+            return str(exc).split("; ")
+        return []
 
     def state_space(self) -> StateSpace:
         """The channel's matrices from the FMU parameters (raises ValueError if impossible)."""
@@ -205,8 +204,7 @@ class ChannelController(support.MaglevSlave):
 
     def _measured(self) -> tuple[np.ndarray, np.ndarray]:
         """``(y, ydot)`` (channels, 2): the measurements at the current time and their rates."""
-        y = measurements(self.effective_input("acc"), self.effective_input("gap"))
-        return y, measurements(self._u["acc_rate"], self._u["gap_rate"])
+        return measurements(*self._measured_now()), measurements(self._u["acc_rate"], self._u["gap_rate"])
 
     def _measured_now(self) -> tuple[np.ndarray, np.ndarray]:
         """``(acc, gap)`` (channels,) at the current time (cached with the outputs)."""
@@ -217,15 +215,15 @@ class ChannelController(support.MaglevSlave):
     def _outputs(self) -> dict[str, np.ndarray]:
         """Both outputs (cached until the next input, step, state or parameter change)."""
         if self._out is None:
-            self._out = {"voltage": self._voltage_now(), "voltage_rate": self._voltage_rate()}
-        elif "voltage_rate" not in self._out:
-            self._out["voltage_rate"] = self._voltage_rate()
+            self._out = {"voltage": self._voltage_now()}
+        if "voltage_rate" not in self._out:
+            self._out["voltage_rate"] = self._voltage_rate(self._out["voltage"])
         return self._out
 
     def _flat_outputs(self, plan: np.ndarray | None = None) -> np.ndarray:
         """The batched getReal's vector: ``voltage_rate`` (a lookahead or a derivative) is
         computed only when ``plan`` reads it; our master's schemes read only the voltage."""
-        if plan is not None and plan.max() < self.N_CHANNELS:  # voltage only (registered first)
+        if plan is not None and not self._reads_outputs(plan, ("voltage_rate",)):
             if self._out is None:
                 self._out = {"voltage": self._voltage_now()}
             return self._out["voltage"]
@@ -234,16 +232,15 @@ class ChannelController(support.MaglevSlave):
     def _voltage_now(self) -> np.ndarray:
         return voltage(self._x, measurements(*self._measured_now()), self.state_space())
 
-    def _voltage_rate(self) -> np.ndarray:
-        """``voltage_rate``: the secant over the step ahead (as doStep will take it if nothing
-        changes), or the derivative ``C (A x + B y) + D ydot`` (parameter rate_outputs)."""
-        ss, h = self.state_space(), self._step_hint
-        acc, gap = self._measured_now()
+    def _voltage_rate(self, v: np.ndarray) -> np.ndarray:
+        """``voltage_rate`` of the voltage ``v`` now: the secant over the step ahead (as doStep
+        will take it if nothing changes), or the derivative ``C (A x + B y) + D ydot``
+        (parameter rate_outputs)."""
         if self.secant_rates():
+            ss, h = self.state_space(), self._step_hint
             y, ydot = self._measured()
-            v = voltage(self._x, y, ss)
             return (voltage(advance(self._x, y, ydot, self._step_matrices(h)), y + ydot * h, ss) - v) / h
-        return voltage_and_derivative(self._x, acc, gap, self._u["acc_rate"], self._u["gap_rate"], self._fused())[1]
+        return voltage_and_derivative(self._x, *self._measured_now(), self._u["acc_rate"], self._u["gap_rate"], self._fused())[1]
 
     def _fused(self) -> tuple:
         """``(M, D, CB)`` of :func:`voltage_and_derivative` (cached with the state space)."""
@@ -255,8 +252,7 @@ class ChannelController(support.MaglevSlave):
         return self._fused_matrices
 
     def do_step(self, current_time: float, step_size: float) -> bool:
-        y = measurements(*self._measured_now())
-        ydot = measurements(self._u["acc_rate"], self._u["gap_rate"])
+        y, ydot = self._measured()
         x = advance(self._x, y, ydot, self._step_matrices(step_size))
         if not np.all(np.isfinite(x)):
             self.log_error(f"t = {current_time + step_size:.6f} s: controller state became non-finite")

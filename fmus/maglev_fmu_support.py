@@ -441,6 +441,7 @@ class MaglevSlave(Fmi2Slave):
         self._out_slot: dict[int, tuple[str, int | None]] = {}
         self._in_slot: dict[int, tuple[str, int]] = {}
         self._get_plans: dict[tuple[int, ...], np.ndarray | None] = {}
+        self._plan_reads: dict[tuple[int, tuple[str, ...]], bool] = {}  # (id of a plan, output keys) -> reads one
         self._set_plans: dict[tuple[int, ...], list | None] = {}
         self._flat_sizes: dict[str, int] = {}  # output key -> size, in the order of registration
         self._step_hint = DEFAULT_STEP_S  # the step the FMU expects next (class docstring)
@@ -469,8 +470,7 @@ class MaglevSlave(Fmi2Slave):
         if unknown:
             raise ValueError(f"{path.name}: no such parameters {unknown}")
         self._par.update(values)
-        self._secant = None
-        self.parameters_changed()
+        self._parameters_set()
 
     # --- rate outputs ----------------------------------------------------------------------------
     def add_rate_outputs_parameter(self) -> None:
@@ -482,12 +482,21 @@ class MaglevSlave(Fmi2Slave):
     def secant_rates(self) -> bool:
         """True when the rate outputs are secants of the lookahead (``rate_outputs = "secant"``)."""
         if self._secant is None:
-            self._secant = str(self._par.get("rate_outputs", RATE_OUTPUT_KINDS[0])).strip().lower() == "secant"
+            self._secant = self._rate_outputs_kind() == "secant"
         return self._secant
 
+    def _rate_outputs_kind(self) -> str:
+        return str(self._par.get("rate_outputs", RATE_OUTPUT_KINDS[0])).strip().lower()
+
     def rate_outputs_problems(self) -> list[str]:
-        value = str(self._par.get("rate_outputs", RATE_OUTPUT_KINDS[0])).strip().lower()
+        """The problem with ``rate_outputs`` (none for an FMU without that parameter)."""
+        value = self._rate_outputs_kind()
         return [] if value in RATE_OUTPUT_KINDS else [f"rate_outputs = {value!r} must be one of {list(RATE_OUTPUT_KINDS)}"]
+
+    def _parameters_set(self) -> None:
+        """Parameters changed: drop what is derived from them (here and in the subclass)."""
+        self._secant = None
+        self.parameters_changed()
 
     # --- hooks ---------------------------------------------------------------------------------
     def parameters_changed(self) -> None:
@@ -511,8 +520,7 @@ class MaglevSlave(Fmi2Slave):
 
         def set_par(value: Any, key: str = name) -> None:
             self._par[key] = value
-            self._secant = None
-            self.parameters_changed()
+            self._parameters_set()
 
         var = kind(
             name,
@@ -615,6 +623,16 @@ class MaglevSlave(Fmi2Slave):
             flat[where] = out[key]
         return flat
 
+    def _reads_outputs(self, plan: np.ndarray, keys: tuple[str, ...]) -> bool:
+        """Whether the getReal ``plan`` (positions in the flat output vector; plans are kept in
+        ``_get_plans``, so their ids are stable) reads an element of the outputs ``keys``."""
+        hit = self._plan_reads.get((id(plan), keys))
+        if hit is None:
+            offsets, sizes = self._flat_offsets, self._flat_sizes
+            hit = any(bool(np.any((plan >= offsets[k]) & (plan < offsets[k] + sizes[k]))) for k in keys)
+            self._plan_reads[(id(plan), keys)] = hit
+        return hit
+
     def _flat_outputs(self, plan: np.ndarray | None = None) -> np.ndarray:
         """Every registered real output at the current time as one vector (cached with
         ``_outputs()``). ``plan``: the positions the caller reads (a subclass may compute
@@ -686,9 +704,9 @@ class MaglevSlave(Fmi2Slave):
         if signal is None or signal.time == self._t:
             return self._input_array(key)
         u, rate = self._input_array(key), self._input_array(signal.rate)
-        if signal.rate2 is None:
-            return u + rate * (self._t - (signal.times if signal.time is None else signal.time))
         elapsed = signal.elapsed(self._t)
+        if signal.rate2 is None:
+            return u + rate * elapsed
         h = self._step_hint
         rate2 = self._input_array(signal.rate2)
         return u + rate * np.minimum(elapsed, h) + rate2 * np.maximum(elapsed - h, 0.0)
@@ -714,7 +732,7 @@ class MaglevSlave(Fmi2Slave):
             signal.time = self._t
 
     def exit_initialization_mode(self) -> None:
-        problems = self._parameter_problems()
+        problems = self._parameter_problems() + self.rate_outputs_problems()
         if problems:
             for text in problems:
                 self.log_error(f"{self.instance_name}: bad parameter: {text}")
@@ -743,8 +761,7 @@ class MaglevSlave(Fmi2Slave):
     def _set_fmu_state(self, state: dict[str, Any]) -> None:
         if state["par"] != self._par:
             self._par = dict(state["par"])
-            self._secant = None
-            self.parameters_changed()
+            self._parameters_set()
         self._t, self._t0 = float(state["t"]), float(state["t0"])
         self._step_hint = float(state["step_hint"])
         for key, times in state["set_time"].items():

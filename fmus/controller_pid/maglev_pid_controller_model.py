@@ -26,7 +26,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-# The channel algebra is shared with UTM-01 (the FMU steps with support.discretise / advance).
+# The channel algebra is shared with UTM-01 (the FMU steps with channels.discretise / advance).
 from fmus.maglev_fmu_channels import StateSpace, channel_parameter_problems, derivatives, measurements, voltage  # noqa: F401
 
 N_CHANNELS = 8

@@ -79,7 +79,7 @@ class MaglevGuideway(support.MaglevSlave):
         self._setup: GuidewaySetup | None = None
         self._force = np.zeros(N_LOADS)
         self._force_rate = np.zeros(N_LOADS)
-        # the load signal of the last step at its end (force, rate): the lookahead continues it
+        # the load signal of the last step (force at its start, rate): the lookahead continues it
         self._last_load: tuple[np.ndarray, np.ndarray] = (np.zeros(N_LOADS), np.zeros(N_LOADS))
         self._load_time = 0.0  # the start of the last step
         self._q = np.zeros((0, 0))
@@ -188,8 +188,8 @@ class MaglevGuideway(support.MaglevSlave):
         try:
             self.setup()
         except (ValueError, OSError) as exc:
-            return str(exc).split("; ") + self.rate_outputs_problems()
-        return self.rate_outputs_problems()
+            return str(exc).split("; ")
+        return []
 
     # --- FMI functions ----------------------------------------------------------------------
     def do_step(self, current_time: float, step_size: float) -> bool:

@@ -149,6 +149,8 @@ def check_params(p: GuidewayParams) -> list[str]:
 
 # --- modal kinematics ---------------------------------------------------------------------
 SUPPORT_AHEAD_S = 2e-9  # [s] at a communication point, a point this close before a support is beyond it
+
+
 class ModalPoints(NamedTuple):
     """Where a set of points are on the girder line, and the mode shapes there."""
 

@@ -16,6 +16,7 @@ staged copy).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import sys
 from pathlib import Path
@@ -65,7 +66,7 @@ GEOMETRY_PARAMS: dict[str, tuple[str, str]] = {
 INPUT_ARRAYS = ("voltage", "voltage_rate", "w_magnet", "wdot_magnet", "w_sensor", "wdot_sensor")
 PREVIEW_INPUTS = ("wdot_magnet_step2", "wdot_sensor_step2")  # the surface's rates over the step after the next
 CORE_INPUTS = frozenset(("w_magnet", "w_sensor"))  # inputs of vehicle_core
-RATE_OUTPUTS = ("gap_rate", "force_rate", "acc_rate")  # the secants of the lookahead (vehicle_rates)
+RATE_OUTPUTS = ("gap_rate", "force_rate", "acc_rate")  # secants of the lookahead or derivatives (_rates)
 # the RATE_OUTPUTS in the flat output vector until a read needs them
 ZERO_RATES = {"gap_rate": np.zeros(N_CIR), "force_rate": np.zeros(N_MAG), "acc_rate": np.zeros(N_CIR)}
 
@@ -90,9 +91,7 @@ class MaglevVehicle(support.MaglevSlave):
         self._u_now: model.VehicleInputs | None = None  # the inputs at the current time (cached)
         self._flat: np.ndarray | None = None  # flat outputs of the batched getReal: the core ...
         self._flat_rates = False  # ... and whether the RATE_OUTPUTS are written into it
-        self._needs_rates: dict[int, bool] = {}  # getReal plan (id) -> does it read RATE_OUTPUTS
         self._u = model.VehicleInputs()
-        self._u_step = self._u  # the inputs of the last step, at its start
         self._preview = {key: np.zeros(N_MAG if "magnet" in key else N_CIR) for key in PREVIEW_INPUTS}
         self._y = np.zeros(model.STATE_SIZE)
         self._register_parameters()
@@ -183,7 +182,7 @@ class MaglevVehicle(support.MaglevSlave):
     def _outputs(self) -> dict[str, np.ndarray]:
         """All outputs at the current time from the state and the current inputs (cached in
         two levels: the core, which only a new state or new ``w`` inputs invalidate, and the
-        rates on top of it, which a new ``wdot`` or voltage invalidates)."""
+        rates on top of it, which any other new input invalidates)."""
         if self._out is None:
             core = self._core_outputs()
             self._out = {**core, **self._rates(core)}
@@ -221,15 +220,13 @@ class MaglevVehicle(support.MaglevSlave):
 
     def _extrapolated_inputs(self) -> model.VehicleInputs:
         """``self._u`` with the values (and slopes) of the signals set before now as they stand now."""
-        u = self._u
-        now = {"voltage": u.voltage, "w_magnet": u.w_magnet, "wdot_magnet": u.wdot_magnet}
-        now.update(w_sensor=u.w_sensor, wdot_sensor=u.wdot_sensor)
+        now = {}
         for value, rate in (("voltage", ""), ("w_magnet", "wdot_magnet"), ("w_sensor", "wdot_sensor")):
             if self._signals[value].time != self._t:
                 now[value] = self.effective_input(value)
                 if rate:
                     now[rate] = self.effective_rate(value)
-        return model.VehicleInputs(voltage_rate=u.voltage_rate, **now)
+        return dataclasses.replace(self._u, **now)
 
     def _flat_outputs(self, plan: np.ndarray | None = None) -> np.ndarray:
         """The flat output vector, valid at least at the positions ``plan`` (None: all):
@@ -238,38 +235,28 @@ class MaglevVehicle(support.MaglevSlave):
         core = self._core_outputs()
         if self._flat is None:
             self._flat = self._concatenate_outputs({**core, **ZERO_RATES})
-        if not self._flat_rates and (plan is None or self._reads_rates(plan)):
+        if not self._flat_rates and (plan is None or self._reads_outputs(plan, RATE_OUTPUTS)):
             for key, values in self._rates(core).items():
                 start = self._flat_offsets[key]
                 self._flat[start : start + self._flat_sizes[key]] = values
             self._flat_rates = True
         return self._flat
 
-    def _reads_rates(self, plan: np.ndarray) -> bool:
-        hit = self._needs_rates.get(id(plan))
-        if hit is None:
-            hit = False
-            for key in RATE_OUTPUTS:
-                start = self._flat_offsets[key]
-                hit = hit or bool(np.any((plan >= start) & (plan < start + self._flat_sizes[key])))
-            self._needs_rates[id(plan)] = hit
-        return hit
-
     def _car_position(self, t: float) -> float:
         return self._par["x_car0"] + self._par["speed"] * (t - self._t0)
 
     def _parameter_problems(self) -> list[str]:
-        return parameter_problems(self._par) + self.rate_outputs_problems()
+        return parameter_problems(self._par)
 
     # --- FMI functions ----------------------------------------------------------------------
     def do_step(self, current_time: float, step_size: float) -> bool:
         p = self.params()
         ahead = self._ahead
-        self._u_step = self._inputs_now()
+        u = self._inputs_now()  # the inputs of this step, at its start
         if ahead is not None and ahead.step_s == step_size and current_time == self._t:
             y = ahead.y  # the lookahead of the rate outputs was this very step
         else:
-            y = model.advance(self._y, self._u_step, step_size, p, support.substeps(step_size, self._par["max_substep"]))
+            y = model.advance(self._y, u, step_size, p, support.substeps(step_size, self._par["max_substep"]))
         self._step_hint = step_size
         if not np.all(np.isfinite(y)):
             self.log_error(f"t = {current_time + step_size:.6f} s: vehicle state became non-finite; step rejected")
@@ -278,7 +265,6 @@ class MaglevVehicle(support.MaglevSlave):
         self._drop_outputs()
         # only the magnet gaps are needed here (the inputs usually change before any read),
         # on the surface as it stood at the end of the step (the line the step followed)
-        u = self._u_step
         hit = first_contact(p.fast.magnet_gap(y, u.w_magnet + u.wdot_magnet * step_size), p)
         if hit:
             j = (hit - 1) // 4 + 1

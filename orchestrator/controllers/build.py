@@ -125,7 +125,7 @@ def _build_here(script: Path, out_dir: Path, files: list[Path]) -> dict[str, Any
 
     from fmus.build import SPECS, finish_fmu
 
-    ours = {name for spec in SPECS.values() for name in (spec.script.stem, spec.model.stem, spec.support_module)}
+    ours = set().union(*(spec.module_names for spec in SPECS.values()))
     if script.stem in ours:
         raise ValueError(f"the script's name {script.stem!r} is a module of our own FMUs; give it a name of its own")
     cls, units, dependencies, notes = _class_interface(script)
