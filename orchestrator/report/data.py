@@ -169,7 +169,8 @@ def _sort_key(v: Any) -> tuple[int, Any]:
     return (0, float(v)) if isinstance(v, (int, float)) else (1, str(v))
 
 
-def _float_or_none(v: Any) -> float | None:
+def as_number(v: Any) -> float | None:
+    """``v`` as a float when it is a number (not a bool), else None (a missing or text cell)."""
     return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else None
 
 
@@ -194,9 +195,9 @@ def load_bisection(sweeps_dir: Path, name: str) -> BisectionStudy | None:
             Critical(
                 params,
                 str(row.get("result", "error")),
-                _float_or_none(row.get("last_stable")),
-                _float_or_none(row.get("first_diverged")),
-                _float_or_none(row.get("diverged_at_m")),
+                as_number(row.get("last_stable")),
+                as_number(row.get("first_diverged")),
+                as_number(row.get("diverged_at_m")),
                 evaluated,
                 mine,
             )
@@ -209,7 +210,7 @@ def load_bisection(sweeps_dir: Path, name: str) -> BisectionStudy | None:
         dict(data["bisect"]),
         list(data.get("parameter_keys", [])),
         cases,
-        _float_or_none(data.get("wall_time_s")),
+        as_number(data.get("wall_time_s")),
         data.get("source"),
     )
 
@@ -303,6 +304,7 @@ class Studies:
     sweeps_dir: Path
     grids: dict[str, list[Row]] = field(default_factory=dict)
     bisections: dict[str, BisectionStudy] = field(default_factory=dict)
+    manifests: dict[str, dict[str, Any]] = field(default_factory=dict)  # sweep.json by grid, read once
 
     def rows(self, name: str) -> list[Row] | None:
         return self.grids.get(name)
@@ -312,10 +314,12 @@ class Studies:
 
     def manifest(self, name: str) -> dict[str, Any]:
         """``sweep.json`` of a grid ({} if unreadable)."""
-        try:
-            return json.loads((self.sweeps_dir / name / "sweep.json").read_text())
-        except (OSError, ValueError):
-            return {}
+        if name not in self.manifests:
+            try:
+                self.manifests[name] = json.loads((self.sweeps_dir / name / "sweep.json").read_text())
+            except (OSError, ValueError):
+                self.manifests[name] = {}
+        return self.manifests[name]
 
 
 def load_studies(sweeps_dir: Path) -> Studies:

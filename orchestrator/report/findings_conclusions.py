@@ -14,6 +14,7 @@ from orchestrator.report.data import (
     RATIO,
     RESPONSES,
     SPEED,
+    STARTUP_WINDOW_M,
     Row,
     Studies,
     by_speed,
@@ -155,7 +156,7 @@ def conclusion2_amplified(studies: Studies) -> Finding:
     condition = amplification(start)
     if condition is None:
         return Finding("Concl. 2", paper, ours, NO_DATA if default is None else NOT_REPRODUCED, reason=reasons("fade_in"))
-    text = f"start-up study (smallest gap of the first 30 m): {condition.text()}"
+    text = f"start-up study (smallest gap of the first {STARTUP_WINDOW_M:g} m): {condition.text()}"
     if condition.amplified:
         return Finding("Concl. 2", paper, ours, UNDER_CONDITION, "a start with no (or a short) fade-in", text, reasons("fade_in"))
     partly = condition.largest >= AMPLIFIED or (default is not None and default.largest >= AMPLIFIED)

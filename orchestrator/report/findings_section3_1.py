@@ -19,9 +19,11 @@ from orchestrator.report.data import (
     FADE,
     RATIO,
     RESPONSES,
+    STARTUP_WINDOW_M,
     BisectionStudy,
     Row,
     Studies,
+    as_number,
     first_diverging_speed,
     paired,
     rel_diff,
@@ -70,23 +72,18 @@ def model_pair(rows: list[Row] | None, **where: Any) -> tuple[Row, Row] | None:
     return (pair["linear"], pair["nonlinear"]) if "linear" in pair and "nonlinear" in pair else None
 
 
-def _number(row: Row, key: str) -> float | None:
-    v = row.get(key)
-    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else None
-
-
 def peak_differences(lin: Row, non: Row) -> dict[str, float]:
     """Relative nonlinear - linear difference of each Fig. 7 peak (voltage excluded)."""
     out = {}
     for name, key in FIG7_PEAKS.items():
-        a, b = _number(non, key), _number(lin, key)
+        a, b = as_number(non.get(key)), as_number(lin.get(key))
         if a is not None and b:
             out[name] = rel_diff(a, b)
     return out
 
 
 def _ratio(non: Row, lin: Row, key: str = "voltage_dev_max_v") -> float:
-    a, b = _number(non, key), _number(lin, key)
+    a, b = as_number(non.get(key)), as_number(lin.get(key))
     return a / b if a is not None and b else float("nan")
 
 
@@ -99,7 +96,7 @@ def _where(non: Row) -> str:
     at, gap, gap_at = non.get("voltage_peak_at_m"), non.get("startup_airgap_min_mm"), non.get("startup_airgap_at_m")
     text = f"nonlinear peak voltage at {fmt(at)} m" if at is not None else ""
     if gap is not None:
-        text += f"; smallest gap in the first 30 m {fmt(gap)} mm at {fmt(gap_at)} m"
+        text += f"; smallest gap in the first {STARTUP_WINDOW_M:g} m {fmt(gap)} mm at {fmt(gap_at)} m"
     if non.get("airgap_min_at_m") is not None:
         text += f"; over the run {fmt(non.get('airgap_dev_min_mm'))} mm at {fmt(non.get('airgap_min_at_m'))} m"
     return text
@@ -110,9 +107,9 @@ def _where(non: Row) -> str:
 def fig7_little_difference(studies: Studies) -> Finding:
     paper = "Fig. 7 (300 km/h, KIMM02, ratio 3000): the time histories of linear and nonlinear analysis make little difference"
     pair = model_pair(studies.rows("fig7"))
-    if pair is None or not peak_differences(*pair):
+    diffs = peak_differences(*pair) if pair is not None else {}
+    if not diffs:
         return Finding("Fig. 7", paper, "-", NO_DATA)
-    diffs = peak_differences(*pair)
     worst = max(diffs, key=lambda k: diffs[k])
     ours = f"largest relative difference of the peaks (all but the voltage): {diffs[worst]:.1%} ({worst}); " + ", ".join(
         f"{k} {v:.1%}" for k, v in diffs.items()
@@ -135,7 +132,7 @@ def fig7_little_difference(studies: Studies) -> Finding:
 
 
 def _lower_except_voltage(lin: Row, non: Row) -> tuple[list[str], float]:
-    lower = [k for k, m in FIG7_PEAKS.items() if (_number(non, m) or 0.0) < (_number(lin, m) or 0.0)]
+    lower = [k for k, m in FIG7_PEAKS.items() if (as_number(non.get(m)) or 0.0) < (as_number(lin.get(m)) or 0.0)]
     return lower, _ratio(non, lin)
 
 
@@ -229,7 +226,7 @@ def fig8_nonlinear_alone(studies: Studies) -> Finding:
             + f"); nonlinear / linear peak voltage = {_ratio(non, lin):.2f}"
         )
         reproduced = lin["status"] == "ok" and non["status"] == "diverged"
-        at = _number(non, "diverged_at_m")
+        at = as_number(non.get("diverged_at_m"))
         if reproduced and at is not None and AROUND_10M[0] < at <= AROUND_10M[1]:
             return Finding("Fig. 8", paper, ours, REPRODUCED)
     bands = nonlinear_alone_bands(studies.bisection("fig8_scale"), studies.bisection("startup_scale"))
@@ -286,7 +283,7 @@ def nonlinear_alone_bands(full: BisectionStudy | None, start: BisectionStudy | N
                 continue
             if non.first_diverged <= linear_ok:
                 last = non.runs.get(non.last_stable) if non.last_stable is not None else None
-                gap = _number(last, "airgap_dev_min_mm") if last else None
+                gap = as_number(last.get("airgap_dev_min_mm")) if last else None
                 out.append(AloneBand(float(fade), Band(non.first_diverged, linear_ok), non.diverged_at_m, where, gap))
     return out
 
