@@ -10,6 +10,7 @@ their values.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
@@ -119,9 +120,10 @@ def exchange_plan(units: dict[str, FmuUnit], connections: list[Connection]) -> l
     return plan
 
 
-def check_connections(units: dict[str, FmuUnit], connections: list[Connection]) -> list[Connection]:
+def check_connections(units: dict[str, Any], connections: list[Connection]) -> list[Connection]:
     """Check every connection against the model descriptions; drop optional rate links
-    the destination does not offer (a user's controller need not take rates)."""
+    the destination does not offer (a user's controller need not take rates). ``units``:
+    anything with ``has`` and ``require`` by unit name (FmuUnit, or ssp's model descriptions)."""
     checked = []
     for c in connections:
         for unit in (c.src_unit, c.dst_unit):

@@ -29,6 +29,7 @@ from xml.etree import ElementTree as ET
 
 import numpy as np
 
+from orchestrator.exchange import check_connections
 from orchestrator.fmu_unit import CosimError
 from orchestrator.scenario import Scenario
 from orchestrator.system import SystemDescription, array_names, system_for_scenario
@@ -102,17 +103,14 @@ class _Described:
 def links(system: SystemDescription, fmus: dict[str, _Described]) -> list[Link]:
     """The SSP connections of ``system``, as a generic master makes them
     (``Connection.for_scheme("jacobi-plain")``): every connection, its rate output -> rate
-    input and its preview output -> preview input where both sides offer them; a rate input
-    without a rate output stays unconnected (0, i.e. held)."""
+    input and its preview output -> preview input where both sides offer them (as our master
+    checks them: :func:`orchestrator.exchange.check_connections`); a rate input without a rate
+    output stays unconnected (0, i.e. held)."""
     out = []
-    for c in (c.for_scheme("jacobi-plain") for c in system.connections):
-        what = f"connection {c.src_unit}.{c.src_var} -> {c.dst_unit}.{c.dst_var}"
-        src, dst = fmus[c.src_unit], fmus[c.dst_unit]
-        src.require(c.src_var, "output", what)
-        dst.require(c.dst_var, "input", what)
+    for c in check_connections(fmus, [c.for_scheme("jacobi-plain") for c in system.connections]):
         out.append(Link(c.src_unit, c.src_var, c.dst_unit, c.dst_var))
         for rate_src, rate in ((c.rate_src, c.rate), (c.preview_src, c.preview)):
-            if rate and rate_src and dst.has(rate, "input") and src.has(rate_src, "output"):
+            if rate_src:
                 out.append(Link(c.src_unit, rate_src, c.dst_unit, rate))
     return out
 
