@@ -156,6 +156,10 @@ class BisectionStudy:
         found = [c for c in self.cases if all(_same(c.parameters.get(k), v) for k, v in keys.items())]
         return found[0] if len(found) == 1 else None
 
+    def twin(self, case: Critical, em_model: str, keys: list[str]) -> Critical | None:
+        """The case of the magnet model ``em_model`` with ``case``'s values of ``keys``."""
+        return self.find(run__em_model=em_model, **{k.replace(".", "__"): case.parameters[k] for k in keys})
+
     def values_of(self, key: str) -> list[Any]:
         """The distinct values of a grid key over the cases, sorted."""
         return sorted({c.parameters[key] for c in self.cases if key in c.parameters}, key=_sort_key)

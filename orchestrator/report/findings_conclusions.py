@@ -188,9 +188,8 @@ def conclusion3_nonlinear_alone(studies: Studies) -> Finding:
         for case in study.cases:
             if case.parameters.get(EM) != "nonlinear":
                 continue
-            where = {k.replace(".", "__"): case.parameters[k] for k in groups}
             total += 1
-            count += nonlinear_alone(case, study.find(run__em_model="linear", **where), study.settings) is not None
+            count += nonlinear_alone(case, study.twin(case, "linear", groups), study.settings) is not None
         if total:
             bands.append(f"{name}: a band of roughness where only the nonlinear model diverges in {count} of {total} cases")
     ours = "; ".join(texts) or "-"

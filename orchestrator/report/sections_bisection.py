@@ -14,6 +14,7 @@ from orchestrator.report.data import (
     STARTUP_WINDOW_M,
     Z0,
     BisectionStudy,
+    Critical,
     Row,
     Studies,
     first_diverging_speed,
@@ -40,10 +41,8 @@ def _settings_text(study: BisectionStudy) -> str:
     ).replace("  ", " ")
 
 
-def _band_text(study: BisectionStudy, **where: Any) -> str:
-    band = nonlinear_alone(
-        study.find(run__em_model="nonlinear", **where), study.find(run__em_model="linear", **where), study.settings
-    )
+def _band_text(study: BisectionStudy, case: Critical, keys: list[str]) -> str:
+    band = nonlinear_alone(study.twin(case, "nonlinear", keys), study.twin(case, "linear", keys), study.settings)
     return band.text() if band else "none"
 
 
@@ -116,8 +115,7 @@ def startup_section(studies: Studies, out_dir: Path) -> str:
         for case in study.cases:
             if case.parameters.get(EM) != "nonlinear":
                 continue
-            where = {k.replace(".", "__"): case.parameters[k] for k in groups}
-            lin = study.find(run__em_model="linear", **where)
+            lin = study.twin(case, "linear", groups)
             table_rows.append(
                 {
                     **{k: case.parameters[k] for k in groups},
@@ -125,7 +123,7 @@ def startup_section(studies: Studies, out_dir: Path) -> str:
                     "nl_at": case.diverged_at_m,
                     "lin": critical_text(lin, study.settings),
                     "lin_at": lin.diverged_at_m if lin else None,
-                    "band": _band_text(study, **where),
+                    "band": _band_text(study, case, groups),
                 }
             )
         text.append(
