@@ -11,7 +11,7 @@ import math
 import os
 import sys
 import tempfile
-from contextlib import nullcontext
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 from typing import Any
 
@@ -226,6 +226,20 @@ def _executor(workers: int | None, scheduler: str | None):
     return make_executor(workers, scheduler)
 
 
+@contextmanager
+def _study_folder(out: PathLike | None, prefix: str, workers: int | None, scheduler: str | None):
+    """``(folder, executor)`` of a sweep or stability study: ``out`` (checked to be writable),
+    or a temporary folder removed afterwards; the executor is shut down at the end."""
+    if out is not None:
+        prepare_output_dir(out, "out")
+    with tempfile.TemporaryDirectory(prefix=prefix) if out is None else nullcontext(out) as folder:
+        executor = _executor(workers, scheduler)
+        try:
+            yield Path(folder), executor
+        finally:
+            executor.shutdown(wait=False, cancel_futures=True)
+
+
 def _progress(progress: bool | None) -> bool:
     return sys.stderr.isatty() if progress is None else bool(progress)
 
@@ -260,17 +274,9 @@ def sweep(
     specs = expand_runs(definition, name)  # every run validated before anything starts
     if parquet:
         _require_parquet()
-    if out is not None:
-        prepare_output_dir(out, "out")
-    with tempfile.TemporaryDirectory(prefix="maglev-sweep-") if out is None else nullcontext(out) as folder:
-        executor = _executor(workers, scheduler)
-        try:
-            table = run_sweep(
-                definition, Path(folder), name, executor, progress=_progress(progress), parquet=parquet, specs=specs
-            )
-        finally:
-            executor.shutdown(wait=False, cancel_futures=True)
-        frame = sweep_frame(*table)
+    with _study_folder(out, "maglev-sweep-", workers, scheduler) as (folder, executor):
+        table = run_sweep(definition, folder, name, executor, progress=_progress(progress), parquet=parquet, specs=specs)
+    frame = sweep_frame(*table)
     frame.attrs.update(sweep=definition.name, out_dir=None if out is None else str(out))
     return frame
 
@@ -293,14 +299,8 @@ def stability(
 
     definition = _sweep_of(path, None, None, None)
     name = _engine(engine or definition.engine, {})
-    if out is not None:
-        prepare_output_dir(out, "out")
-    with tempfile.TemporaryDirectory(prefix="maglev-stability-") if out is None else nullcontext(out) as folder:
-        executor = _executor(workers, scheduler)
-        try:
-            rows = run_stability(definition, Path(folder), engine=name, executor=executor, progress=_progress(progress))
-        finally:
-            executor.shutdown(wait=False, cancel_futures=True)
+    with _study_folder(out, "maglev-stability-", workers, scheduler) as (folder, executor):
+        rows = run_stability(definition, folder, engine=name, executor=executor, progress=_progress(progress))
     frame = pd.DataFrame.from_records([{k: v for k, v in r.items() if k != "evaluated"} for r in rows])
     frame.attrs.update(sweep=definition.name, out_dir=None if out is None else str(out))
     return frame.set_index("case_id") if len(frame) else frame
