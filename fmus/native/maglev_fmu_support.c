@@ -264,19 +264,25 @@ static int store_input(Instance *inst, fmi2ValueReference vr, double value) {
     return 1;
 }
 
-int fmu_secant_rates(const Instance *inst) {
+/* The value of rate_outputs as the Python layer reads it: stripped and lower-cased, into lower. */
+static void rate_outputs_kind(const Instance *inst, char *lower, size_t size) {
     const InstanceData *d = (const InstanceData *)inst;
-    if (d->rate_outputs == NO_REF) return 1;
     const char *text = fmu_string_value(inst, d->rate_outputs);
     while (isspace((unsigned char)*text)) text++;
     size_t n = strlen(text);
     while (n && isspace((unsigned char)text[n - 1])) n--;
-    char lower[32];
-    if (n >= sizeof lower) return -1;
+    if (n >= size) n = size - 1;
     for (size_t i = 0; i < n; i++) lower[i] = (char)tolower((unsigned char)text[i]);
     lower[n] = '\0';
-    if (strcmp(lower, "secant") == 0) return 1;
-    if (strcmp(lower, "derivative") == 0) return 0;
+}
+
+int fmu_secant_rates(const Instance *inst) {
+    const InstanceData *d = (const InstanceData *)inst;
+    if (d->rate_outputs == NO_REF) return 1;
+    char kind[256];
+    rate_outputs_kind(inst, kind, sizeof kind);
+    if (strcmp(kind, "secant") == 0) return 1;
+    if (strcmp(kind, "derivative") == 0) return 0;
     return -1;
 }
 
@@ -575,8 +581,9 @@ fmi2Status fmi2ExitInitializationMode(fmi2Component c) {
     int problems = model_parameter_problems(inst, inst->model);
     InstanceData *d = (InstanceData *)inst;
     if (d->rate_outputs != NO_REF && fmu_secant_rates(inst) < 0) {
-        fmu_bad_parameter(inst, "rate_outputs = '%s' must be one of ['secant', 'derivative']",
-                          fmu_string_value(inst, d->rate_outputs));
+        char kind[256];
+        rate_outputs_kind(inst, kind, sizeof kind);
+        fmu_bad_parameter(inst, "rate_outputs = '%s' must be one of ['secant', 'derivative']", kind);
         problems++;
     }
     if (problems) {
