@@ -52,6 +52,7 @@ def _with_options(
     iterations: int | None = None,
     controller_fmu: str | None = None,
     controller_parameters: dict[str, Any] | None = None,
+    fmus: str | None = None,
 ) -> Scenario:
     """``scenario`` with the given run, co-simulation and controller options (validated like
     its keys; ``controller_parameters`` are merged name by name into the scenario's)."""
@@ -61,6 +62,7 @@ def _with_options(
         "scheme": scheme,
         "macro_step_s": macro_step_s,
         "iterations": iterations,
+        "fmus": fmus,
         "controller_fmu": controller_fmu,
         "controller_parameters": controller_parameters,
     }
@@ -90,6 +92,7 @@ def run(
     scheme: str | None = None,
     macro_step_s: float | None = None,
     iterations: int | None = None,
+    fmus: str | None = None,
     controller_fmu: str | None = None,
     controller_parameters: dict[str, Any] | None = None,
     progress: bool | None = None,
@@ -99,14 +102,15 @@ def run(
 
     ``engine``: ``"cosim"`` (the three FMUs, the default), ``"monolithic"`` (RK4 on one state
     vector) or ``"monolithic-adaptive"`` (DOP853). The co-simulation options (``scheme``,
-    ``macro_step_s``, ``iterations``; refused for another engine) override the scenario's
-    ``[cosim]`` keys of the same names; ``em_model`` its ``[run] em_model``. The controller:
+    ``macro_step_s``, ``iterations``, ``fmus``: ``"native"``, ``"python"`` or ``"auto"``; refused
+    for another engine) override the scenario's ``[cosim]`` keys of the same names; ``em_model``
+    its ``[run] em_model``. The controller:
     ``controller_fmu`` (``"pid"``, or the path of an FMU, which only the co-simulation runs)
     and ``controller_parameters`` (``{"k1": 40.0}``, merged into ``[cosim.controller_parameters]``).
     ``progress``: a progress bar (default: on a terminal). A run that diverges or is stopped
     with Ctrl-C returns what was computed (``result.status``); bad input raises ScenarioError.
     """
-    options = {"scheme": scheme, "macro_step_s": macro_step_s, "iterations": iterations}
+    options = {"scheme": scheme, "macro_step_s": macro_step_s, "iterations": iterations, "fmus": fmus}
     name = _engine(engine, options)
     scenario = _with_options(
         _scenario(scenario_or_path),
@@ -136,6 +140,7 @@ def compare(
     scheme: str | None = None,
     macro_step_s: float | None = None,
     iterations: int | None = None,
+    fmus: str | None = None,
     progress: bool | None = None,
 ) -> Comparison:
     """Two runs side by side (:class:`Comparison`: ``.differences``, ``.report``,
@@ -156,7 +161,7 @@ def compare(
     if second is None:
         if isinstance(first, RunResult):
             raise ScenarioError("compare(result): give a second RunResult to compare with, or a scenario to run twice")
-        options = {"scheme": scheme, "macro_step_s": macro_step_s, "iterations": iterations}
+        options = {"scheme": scheme, "macro_step_s": macro_step_s, "iterations": iterations, "fmus": fmus}
         _engine(engine, options)
         scenario = _with_options(_scenario(first), em_model, **options)
         if reference_engine is None:
@@ -314,17 +319,24 @@ def _require_parquet() -> None:
 
 
 # --- FMUs and SSP -----------------------------------------------------------------------------
-def build_fmus(out_dir: PathLike | None = None, only: list[str] | None = None) -> dict[str, Path]:
+def build_fmus(out_dir: PathLike | None = None, only: list[str] | None = None, native: bool = True) -> dict[str, Path]:
     """Build the FMUs (vehicle, guideway, UTM-01 and PID controllers; ``only`` some of them)
-    into ``out_dir`` (default ``build/fmus`` of the project) and validate them with fmpy;
-    returns ``{key: path}``. An FMU that fails validation raises FmuValidationError."""
-    from fmus.build import SPECS, build_all, validate
+    into ``out_dir`` (default ``build/fmus`` of the project), and with ``native`` (where a C
+    compiler is found) their native twins into its ``native/`` folder, and validate them with
+    fmpy; returns ``{key: path}`` (native ones as ``"<key> (native)"``). An FMU that fails
+    validation raises FmuValidationError."""
+    from fmus.build import SPECS, build_all, default_out_dir, validate
+    from fmus.native import build as native_build
 
     unknown = sorted(set(only or []) - set(SPECS))
     if unknown:
         raise ScenarioError(f"FMUs {unknown}: unknown; allowed: {sorted(SPECS)}")
     folder = prepare_output_dir(out_dir) if out_dir is not None else None
     paths = build_all(folder, list(only) if only else None)
+    if native and native_build.compiler(native_build.PLATFORMS[0]) is not None:
+        native_dir = (folder or default_out_dir()) / "native"
+        for key, python_fmu in list(paths.items()):
+            paths[f"{key} (native)"] = native_build.build_fmu(key, native_dir, python_fmu)
     problems = {key: p for key, p in validate(paths).items() if p}
     if problems:
         text = "; ".join(f"{key} ({paths[key]}): {', '.join(p)}" for key, p in problems.items())
@@ -338,9 +350,13 @@ def export_ssp(
     *,
     stop_time_s: float | None = None,
     step_s: float | None = None,
+    fmus: str = "native",
 ) -> Path:
     """Write the coupled system of a scenario as an SSP 1.0 archive (the FMUs, their
     connections and parameter values) that fmpy and libcosim run; returns its path.
+
+    ``fmus``: ``"native"`` (default: compiled C, linux64 and win64, nothing else needed where
+    the archive goes) or ``"python"`` (the pythonfmu FMUs: they need this project's Python).
 
     The FMUs are checked as strictly as for a run (readable FMI 2.0 co-simulation FMUs with
     every connected variable); ``stop_time_s`` (default the scenario's duration) and
@@ -350,7 +366,7 @@ def export_ssp(
     from orchestrator.ssp import export_ssp as write_ssp
     from orchestrator.system import system_for_scenario
 
-    scenario = _scenario(scenario_or_path)
+    scenario = _with_options(_scenario(scenario_or_path), fmus=fmus)
     for option, value in (("stop time (--stop-time, stop_time_s)", stop_time_s), ("step (step_s)", step_s)):
         if value is not None and (
             isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0

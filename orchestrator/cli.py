@@ -17,7 +17,7 @@ from typing import Any
 from fmus.vehicle.maglev_vehicle_model import EM_MODELS
 from orchestrator import engines
 from orchestrator.results import EXIT_BAD_INPUT, EXIT_DIVERGED, EXIT_ERROR, EXIT_OK
-from orchestrator.scenario import COSIM_SCHEMES, DEFAULT_SCENARIO_FILE, SCENARIOS_DIR, Scenario, ScenarioError
+from orchestrator.scenario import COSIM_SCHEMES, DEFAULT_SCENARIO_FILE, FMU_KINDS, SCENARIOS_DIR, Scenario, ScenarioError
 
 EXIT_INTERRUPTED = 130  # 128 + SIGINT, as shells report it
 DEFAULT_SCENARIO = DEFAULT_SCENARIO_FILE  # found wherever the current folder is
@@ -35,6 +35,7 @@ def _cosim_options(args: argparse.Namespace) -> dict[str, Any]:
         "scheme": getattr(args, "scheme", None),
         "macro_step_s": getattr(args, "macro_step", None),
         "iterations": getattr(args, "iterations", None),
+        "fmus": getattr(args, "fmus", None),
     }
 
 
@@ -204,13 +205,16 @@ def cmd_stability(args: argparse.Namespace) -> int:
 def cmd_build(args: argparse.Namespace) -> int:
     """Build, then validate with fmpy (an FMU that fails validation: exit 1)."""
     from fmus.build import native_note
+    from fmus.native.build import missing_platforms
 
     paths = _api().build_fmus(args.out, args.only)
     note = native_note()  # the FMUs could not get our loader: what a host without Python needs
     if note:
         print(note, file=sys.stderr)
+    for name, what in missing_platforms().items():
+        print(f"note: the native FMUs have no {name} binary here (install {what})", file=sys.stderr)
     for key, path in paths.items():
-        print(f"{key:15s} {path}  valid")
+        print(f"{key:24s} {path}  valid")
     return EXIT_OK
 
 
@@ -221,7 +225,7 @@ def cmd_export_ssp(args: argparse.Namespace) -> int:
 
     from orchestrator.ssp import NS
 
-    path = _api().export_ssp(args.scenario, args.out, stop_time_s=args.stop_time)
+    path = _api().export_ssp(args.scenario, args.out, stop_time_s=args.stop_time, fmus=args.fmus)
     with zipfile.ZipFile(path) as zf:
         root = ET.fromstring(zf.read("SystemStructure.ssd"))
         names = zf.namelist()
@@ -310,6 +314,11 @@ def _add_cosim_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scheme", choices=list(COSIM_SCHEMES), help="co-simulation coupling scheme")
     parser.add_argument("--macro-step", type=float, help="co-simulation macro step [s] (default 0.001)")
     parser.add_argument("--iterations", type=int, help="corrector passes per macro step with state rollback (default 0)")
+    parser.add_argument(
+        "--fmus",
+        choices=list(FMU_KINDS),
+        help="our FMUs as compiled C ('native') or pythonfmu ('python'); default 'auto': native where cc builds them",
+    )
 
 
 def _add_sweep_options(parser: argparse.ArgumentParser, engine_help: str) -> None:
@@ -401,6 +410,12 @@ def build_parser() -> argparse.ArgumentParser:
     ssp.add_argument("scenario", nargs="?", default=str(DEFAULT_SCENARIO), help="scenario TOML file")
     ssp.add_argument("--out", default="maglev.ssp", help="archive to write (default maglev.ssp)")
     ssp.add_argument("--stop-time", type=float, help="DefaultExperiment stop time [s] (default: the scenario's duration)")
+    ssp.add_argument(
+        "--fmus",
+        choices=["native", "python"],
+        default="native",
+        help="pack the native FMUs (compiled C, default: what a colleague needs) or the Python ones",
+    )
     ssp.set_defaults(func=cmd_export_ssp)
     return parser
 

@@ -415,6 +415,6 @@ def run_cosim(
         channels=recorder.channels(),
         wall_time_s=_time.perf_counter() - t_wall,
         divergence=divergence,
-        extra={"macro_step_s": h, "scheme": scheme, "iterations": iterations},
+        extra={"macro_step_s": h, "scheme": scheme, "iterations": iterations, "fmus": system.fmus},
         interrupted=interrupted,
     )

@@ -31,6 +31,9 @@ from fmus.guideway.maglev_guideway_model import (
 from fmus.vehicle.maglev_vehicle_model import EM_MODELS, VehicleParams
 
 COSIM_SCHEMES = ("gauss-seidel", "jacobi", "jacobi-plain")  # coupling schemes of orchestrator.master
+# which FMUs the co-simulation runs: "native" (compiled C, no Python inside), "python" (pythonfmu),
+# "auto" (native where a C compiler can build them, else python; docs/native_fmus.md)
+FMU_KINDS = ("auto", "native", "python")
 NOMINAL_I0_PER_Z0 = 15.56 / 8.0  # A/mm: the paper keeps i0 proportional to z0 (Sec. 3.2)
 MAX_SPEED_KMH = 1000.0  # far beyond any maglev (the record is 603 km/h); the paper's studies end at 700
 
@@ -128,6 +131,7 @@ SCHEMA: dict[str, dict[str, tuple[type | tuple[type, ...], Any, Check | None, st
             "a path to a controller FMU, relative to the scenario, or 'pid' (the project's PID controller FMU)",
         ),
         "iterations": (int, 0, lambda v: 0 <= v <= 10, "a whole number of corrector passes in 0..10 (0 = none)"),
+        "fmus": (str, "auto", lambda v: v in FMU_KINDS, f"one of {list(FMU_KINDS)} (which of our FMUs the co-simulation runs)"),
         "controller_parameters": (
             dict,
             None,

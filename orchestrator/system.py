@@ -8,6 +8,7 @@ user's controller FMU), :func:`scenario_parameters` the FMU parameter values of 
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -62,6 +63,7 @@ class SystemDescription:
     units: dict[str, UnitSpec]
     connections: list[Connection]
     step_order: list[str]  # order in which Gauss-Seidel steps the units
+    fmus: str = "python"  # the kind of our FMUs in it: "native" or "python"
 
 
 def array_names(name: str, n: int) -> list[str]:
@@ -149,12 +151,13 @@ def system_for_scenario(scenario: Scenario, fmu_dir: Path | None = None) -> Syst
     controller FMU (``[cosim] controller_fmu = "pid"``) or a user's controller FMU (a path)
     as the controller; ``[cosim.controller_parameters]`` are set on it (a user's FMU keeps
     its start values for the rest)."""
-    from fmus.build import CORE_FMUS, ensure_fmus
+    from fmus.build import CORE_FMUS
     from orchestrator.controllers.choice import builtin_model, check_parameters, user_fmu_path
 
     model = builtin_model(scenario)
     built = (*CORE_FMUS, model.fmu_key) if model is not None and model.fmu_key not in CORE_FMUS else CORE_FMUS
-    paths = ensure_fmus(fmu_dir, built)
+    kind = fmu_kind(scenario)
+    paths = ensure_kind(kind, fmu_dir, built)
     controller_path = paths[model.fmu_key] if model is not None else user_fmu_path(scenario)
     if not controller_path.is_file():
         given = scenario.values["cosim"]["controller_fmu"]
@@ -166,4 +169,38 @@ def system_for_scenario(scenario: Scenario, fmu_dir: Path | None = None) -> Syst
         "vehicle": UnitSpec(paths["vehicle"], params["vehicle"]),
         "controller": UnitSpec(controller_path, params["controller"]),
     }
-    return SystemDescription(units=units, connections=default_connections(), step_order=["guideway", "vehicle", "controller"])
+    order = ["guideway", "vehicle", "controller"]
+    return SystemDescription(units=units, connections=default_connections(), step_order=order, fmus=kind)
+
+
+_AUTO_NOTE_SHOWN: list[str] = []
+
+
+def fmu_kind(scenario: Scenario) -> str:
+    """The kind of FMUs ``[cosim] fmus`` asks for: ``native`` or ``python`` (``auto``: native
+    where a C compiler can build them, else python, said once per process)."""
+    from fmus.native.build import PLATFORMS, compiler
+
+    kind = scenario.values["cosim"]["fmus"]
+    if kind != "auto":
+        return kind
+    if compiler(PLATFORMS[0]) is not None:
+        return "native"
+    if not _AUTO_NOTE_SHOWN:
+        print("maglev: no C compiler (cc): running the Python FMUs (install gcc for the native ones)", file=sys.stderr)
+        _AUTO_NOTE_SHOWN.append(kind)
+    return "python"
+
+
+def ensure_kind(kind: str, fmu_dir: Path | None, keys: tuple[str, ...]) -> dict[str, Path]:
+    """The FMUs ``keys`` of ``kind`` (built if missing or stale; native ones go to ``native/``
+    inside ``fmu_dir``). A native build that cannot be done is a CosimError saying why."""
+    from fmus import build
+    from fmus.native import build as native
+
+    if kind == "python":
+        return build.ensure_fmus(fmu_dir, keys)
+    try:
+        return native.ensure_fmus(None if fmu_dir is None else Path(fmu_dir) / "native", keys)
+    except RuntimeError as exc:
+        raise CosimError(f"[cosim] fmus = 'native': {exc}; set [cosim] fmus = 'python' to run the Python FMUs") from None

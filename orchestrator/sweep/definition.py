@@ -16,8 +16,8 @@ from orchestrator.scenario import NESTED_KEYS, SCHEMA, Scenario, ScenarioError, 
 
 SWEEP_KEYS = {"description", "base", "engine", "keep_timeseries", "scenario", "grid", "zip", "bisect"}
 # (section, key): default; keys added later, at their default out of the fingerprint (earlier results stay valid)
-NOT_IN_FINGERPRINT = {("run", "allow_beyond_guideway"): False, ("vehicle", "payload_kg"): 0.0}
-COSIM_ONLY_KEYS = ("scheme", "macro_step_s", "iterations")  # [cosim] keys that only the co-simulation uses
+NOT_IN_FINGERPRINT = {("run", "allow_beyond_guideway"): False, ("vehicle", "payload_kg"): 0.0, ("cosim", "fmus"): "auto"}
+COSIM_ONLY_KEYS = ("scheme", "macro_step_s", "iterations", "fmus")  # [cosim] keys that only the co-simulation uses
 
 
 @dataclass(frozen=True)
