@@ -146,12 +146,12 @@ static int build_irregularity(const Instance *inst, const Model *m, Irregularity
     }
     const double scale = *m->profile_scale, fade = *m->fade_in_length;
     if (!(isfinite(scale) && scale >= 0)) {
-        repr_float(scale, value, sizeof value);
+        fmu_repr_float(scale, value, sizeof value);
         add_problem(problems, "profile_scale = %s must be a finite number >= 0", value);
         return -1;
     }
     if (!(isfinite(fade) && fade >= 0)) {
-        repr_float(fade, value, sizeof value);
+        fmu_repr_float(fade, value, sizeof value);
         add_problem(problems, "fade_in_length = %s must be a finite number >= 0 m", value);
         return -1;
     }
@@ -177,7 +177,7 @@ static int build_irregularity(const Instance *inst, const Model *m, Irregularity
     } else {
         n = strlen(lower);
         if (!(n >= 4 && strcmp(lower + n - 4, ".csv") == 0)) {
-            repr_str(name, shown, sizeof shown);
+            fmu_repr_str(name, shown, sizeof shown);
             add_problem(problems, "profile = %s must be one of ['KIMM01', 'KIMM02', 'KIMM03', 'NONE'] or a .csv file", shown);
             return -1;
         }
@@ -200,11 +200,11 @@ static int build_setup(const Instance *inst, const Model *m, GuidewaySetup *s, P
     const int irregularity_ok = build_irregularity(inst, m, &s->irregularity, problems) == 0;
     const double speed = *m->speed, max_substep = *m->max_substep;
     if (!(isfinite(speed) && speed >= 0.0)) {
-        repr_float(speed, value, sizeof value);
+        fmu_repr_float(speed, value, sizeof value);
         add_problem(problems, "speed = %s must be a finite number >= 0", value);
     }
     if (!(isfinite(max_substep) && max_substep > 0)) {
-        repr_float(max_substep, value, sizeof value);
+        fmu_repr_float(max_substep, value, sizeof value);
         add_problem(problems, "max_substep = %s must be a finite number > 0", value);
     }
     int finite = isfinite(*m->x_car0) != 0;

@@ -19,6 +19,8 @@
 #include <stdlib.h>
 #include <string.h>
 
+#include "maglev_fmu_support.h" /* fmu_repr_float, fmu_repr_str */
+
 /* --- messages ------------------------------------------------------------------------------ */
 void add_problem(Problems *problems, const char *fmt, ...) {
     if (problems->n >= MAX_PROBLEMS) return;
@@ -27,133 +29,6 @@ void add_problem(Problems *problems, const char *fmt, ...) {
     vsnprintf(problems->text[problems->n], PROBLEM_CHARS, fmt, args);
     va_end(args);
     problems->n++;
-}
-
-void repr_float(double x, char *buf, size_t size) {
-    char tmp[40], digits[24];
-    int n_digits = 0, exponent;
-    if (size == 0) return;
-    if (isnan(x)) {
-        snprintf(buf, size, "nan");
-        return;
-    }
-    if (isinf(x)) {
-        snprintf(buf, size, x < 0 ? "-inf" : "inf");
-        return;
-    }
-    if (x == 0.0) {
-        snprintf(buf, size, signbit(x) ? "-0.0" : "0.0");
-        return;
-    }
-    /* the shortest %.Ne that reads back as x has the digits of Python's repr (the nearest of
-     * the shortest) */
-    for (int precision = 0; precision < 17; precision++) {
-        snprintf(tmp, sizeof tmp, "%.*e", precision, x);
-        if (strtod(tmp, NULL) == x) break;
-    }
-    const char *c = tmp;
-    int negative = *c == '-';
-    if (negative) c++;
-    for (; *c && *c != 'e'; c++)
-        if (isdigit((unsigned char)*c)) digits[n_digits++] = *c;
-    while (n_digits > 1 && digits[n_digits - 1] == '0') n_digits--;
-    digits[n_digits] = '\0';
-    exponent = atoi(c + 1);
-    /* float_repr_style 'short': positional for 1e-4 <= |x| < 1e16, else with an exponent */
-    int decpt = exponent + 1;
-    char out[64];
-    size_t k = 0;
-    if (negative) out[k++] = '-';
-    if (decpt > -4 && decpt <= 16) {
-        if (decpt <= 0) {
-            out[k++] = '0';
-            out[k++] = '.';
-            for (int i = 0; i < -decpt; i++) out[k++] = '0';
-            for (int i = 0; i < n_digits; i++) out[k++] = digits[i];
-        } else if (decpt >= n_digits) {
-            for (int i = 0; i < n_digits; i++) out[k++] = digits[i];
-            for (int i = n_digits; i < decpt; i++) out[k++] = '0';
-            out[k++] = '.';
-            out[k++] = '0';
-        } else {
-            for (int i = 0; i < n_digits; i++) {
-                if (i == decpt) out[k++] = '.';
-                out[k++] = digits[i];
-            }
-        }
-        out[k] = '\0';
-    } else {
-        out[k++] = digits[0];
-        if (n_digits > 1) {
-            out[k++] = '.';
-            for (int i = 1; i < n_digits; i++) out[k++] = digits[i];
-        }
-        snprintf(out + k, sizeof out - k, "e%c%02d", exponent < 0 ? '-' : '+', exponent < 0 ? -exponent : exponent);
-    }
-    snprintf(buf, size, "%s", out);
-}
-
-/* Whether Python's str.isprintable() is false for the code point u > 0x7f: the control,
- * format, separator and space characters (not Unicode's whole table: unassigned and private-use
- * code points print as they are here). */
-static int unprintable(unsigned long u) {
-    static const unsigned long ranges[][2] = {
-        {0x80, 0xa0},       {0xad, 0xad},       {0x600, 0x605},     {0x61c, 0x61c},   {0x6dd, 0x6dd},
-        {0x70f, 0x70f},     {0x890, 0x891},     {0x8e2, 0x8e2},     {0x1680, 0x1680}, {0x180e, 0x180e},
-        {0x2000, 0x200f},   {0x2028, 0x202f},   {0x205f, 0x206f},   {0x3000, 0x3000}, {0xd800, 0xdfff},
-        {0xfeff, 0xfeff},   {0xfff9, 0xfffb},   {0x110bd, 0x110bd}, {0x110cd, 0x110cd}, {0x13430, 0x13438},
-        {0x1bca0, 0x1bca3}, {0x1d173, 0x1d17a}, {0xe0001, 0xe0001}, {0xe0020, 0xe007f},
-    };
-    for (size_t i = 0; i < sizeof ranges / sizeof ranges[0]; i++)
-        if (u >= ranges[i][0] && u <= ranges[i][1]) return 1;
-    return 0;
-}
-
-void repr_str(const char *s, char *buf, size_t size) {
-    if (size == 0) return;
-    char quote = (strchr(s, '\'') && !strchr(s, '"')) ? '"' : '\'';
-    size_t k = 0;
-#define PUT(ch)                            \
-    do {                                   \
-        if (k + 1 < size) buf[k++] = (ch); \
-    } while (0)
-    PUT(quote);
-    for (const unsigned char *c = (const unsigned char *)s; *c; c++) {
-        if (*c == '\\' || *c == (unsigned char)quote) {
-            PUT('\\');
-            PUT((char)*c);
-        } else if (*c == '\n' || *c == '\r' || *c == '\t') {
-            PUT('\\');
-            PUT(*c == '\n' ? 'n' : *c == '\r' ? 'r' : 't');
-        } else if (*c < 0x20 || *c == 0x7f) {
-            char hex[5];
-            snprintf(hex, sizeof hex, "\\x%02x", *c);
-            for (int i = 0; hex[i]; i++) PUT(hex[i]);
-        } else if (*c < 0x80) {
-            PUT((char)*c);
-        } else { /* a UTF-8 sequence: the character, or its escape where Python escapes it */
-            const int len = *c >= 0xf0 ? 4 : *c >= 0xe0 ? 3 : *c >= 0xc0 ? 2 : 1;
-            unsigned long u = len == 4 ? *c & 0x07u : len == 3 ? *c & 0x0fu : *c & 0x1fu;
-            int valid = len > 1;
-            for (int i = 1; i < len && valid; i++) {
-                valid = (c[i] & 0xc0) == 0x80;
-                u = (u << 6) | (c[i] & 0x3fu);
-            }
-            if (valid && unprintable(u)) {
-                char esc[24];
-                if (u < 0x100) snprintf(esc, sizeof esc, "\\x%02lx", u);
-                else if (u < 0x10000) snprintf(esc, sizeof esc, "\\u%04lx", u);
-                else snprintf(esc, sizeof esc, "\\U%08lx", u);
-                for (int i = 0; esc[i]; i++) PUT(esc[i]);
-            } else {
-                for (int i = 0; i < (valid ? len : 1); i++) PUT((char)c[i]);
-            }
-            if (valid) c += len - 1;
-        }
-    }
-    PUT(quote);
-#undef PUT
-    buf[k] = '\0';
 }
 
 /* --- parameters ------------------------------------------------------------------------------ */
@@ -192,12 +67,12 @@ void check_params(const GuidewayParams *p, Problems *problems) {
     char value[40];
     for (int i = 0; i < 3; i++) {
         if (!(isfinite(positive[i].value) && positive[i].value > 0)) {
-            repr_float(positive[i].value, value, sizeof value);
+            fmu_repr_float(positive[i].value, value, sizeof value);
             add_problem(problems, "%s = %s must be a finite number > 0", positive[i].name, value);
         }
     }
     if (!(isfinite(p->damping_ratio) && 0 <= p->damping_ratio && p->damping_ratio < 1)) {
-        repr_float(p->damping_ratio, value, sizeof value);
+        fmu_repr_float(p->damping_ratio, value, sizeof value);
         add_problem(problems, "damping_ratio = %s must be in [0, 1)", value);
     }
     if (p->n_spans < 1) add_problem(problems, "n_spans = %d must be a whole number >= 1", p->n_spans);
@@ -957,7 +832,7 @@ static int read_all(const char *path, char **text, size_t *length) {
 int read_profile_csv(const char *path, double **x_m, double **z_m, int *n, char *err, size_t size) {
     char shown[1024], quoted[2100];
     path_str(path, shown, sizeof shown);
-    repr_str(shown, quoted, sizeof quoted);
+    fmu_repr_str(shown, quoted, sizeof quoted);
     *x_m = *z_m = NULL;
     *n = 0;
     char *text = NULL;
@@ -1011,7 +886,7 @@ int read_profile_csv(const char *path, double **x_m, double **z_m, int *n, char 
         int k = snprintf(err, size, "profile file %s: header [", quoted);
         for (int i = 0; i < n_header && k >= 0 && (size_t)k < size; i++) {
             char item[1024];
-            repr_str(header[i], item, sizeof item);
+            fmu_repr_str(header[i], item, sizeof item);
             k += snprintf(err + k, size - (size_t)k, "%s%s", i ? ", " : "", item);
         }
         if (k >= 0 && (size_t)k < size)
@@ -1040,7 +915,7 @@ int read_profile_csv(const char *path, double **x_m, double **z_m, int *n, char 
             }
             if (!py_float(field[columns[j]], &values[j])) {
                 char item[1024];
-                repr_str(field[columns[j]], item, sizeof item);
+                fmu_repr_str(field[columns[j]], item, sizeof item);
                 snprintf(err, size, "profile file %s: not a number table (could not convert string to float: %s)", quoted,
                          item);
                 goto done;

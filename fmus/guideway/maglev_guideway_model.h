@@ -5,8 +5,8 @@
  * (check_params, window_width, window_start, active_spans, step_geometry, point_geometry,
  * modal_force, modal_rates, advance, active_surface, midspan_values, read_profile_csv,
  * Irregularity), the same conventions, the same operations in the same order where the Python
- * spells them out. Nothing here knows about FMI;
- * fmus/guideway/maglev_guideway_fmu.c is the FMU around it.
+ * spells them out. Nothing here knows about FMI (the messages only borrow the layer's
+ * fmu_repr_float and fmu_repr_str); fmus/guideway/maglev_guideway_fmu.c is the FMU around it.
  *
  * Conventions (MODEL.md): track coordinate x [m], the first span starts at x = 0, a rigid
  * approach before it and rigid ground after the last span; deflections positive downward. Each
@@ -36,11 +36,6 @@ void add_problem(Problems *problems, const char *fmt, ...)
     __attribute__((format(printf, 2, 3)))
 #endif
     ;
-
-/* Python's repr() of a float (the shortest text that reads back) and of a str (quotes and
- * escapes), for messages with the Python FMU's exact texts. */
-void repr_float(double x, char *buf, size_t size);
-void repr_str(const char *s, char *buf, size_t size);
 
 /* GuidewayParams: the dataclass fields (SI units; defaults are the FMU's XML start values) and,
  * after guideway_params_derive, its derived values (the Python's properties). */

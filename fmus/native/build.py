@@ -10,7 +10,8 @@ name when it is instantiated. The equations are the C twins of the model modules
 
 Each FMU carries a binary per platform that a cross compiler here can build: linux64 with the
 system C compiler (``cc``), win64 with mingw-w64 (``x86_64-w64-mingw32-gcc``, Debian's package
-``mingw-w64``); a platform whose compiler is missing is left out and said so. The sources travel
+``mingw-w64``), darwin64 (macOS on Intel, untested: no Mac here) with zig (the Python package
+``ziglang``); a platform whose compiler is missing is left out and said so. The sources travel
 in ``sources/`` (FMI's source-code FMU), so an importer can rebuild them for another platform.
 
 Use ``maglev build`` (which builds both kinds) or ``python -m fmus.native.build [--out DIR]``.
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import importlib.util
 import os
 import shlex
 import shutil
@@ -85,10 +87,14 @@ class Platform:
     flags: tuple[str, ...]
 
 
+ZIG_CC = ("ziglang", "cc")  # zig's C compiler from the Python package ziglang: python -m ziglang cc
 PLATFORMS = (
     Platform("linux64", ".so", (("cc",), ("gcc",), ("clang",)), ("-fPIC", "-fvisibility=hidden", "-shared")),
     Platform("win64", ".dll", (("x86_64-w64-mingw32-gcc",),), ("-shared", "-static-libgcc")),
+    # macOS on Intel (FMI 2.0 darwin64), cross-compiled by zig: built, but no Mac here runs it
+    Platform("darwin64", ".dylib", ((*ZIG_CC, "-target", "x86_64-macos"),), ("-fPIC", "-fvisibility=hidden", "-shared")),
 )
+UNTESTED_PLATFORMS = ("darwin64",)
 
 
 def compiler(platform: Platform) -> list[str] | None:
@@ -98,7 +104,10 @@ def compiler(platform: Platform) -> list[str] | None:
         if shutil.which(cc[0]):
             return cc
     for candidate in platform.compilers:
-        if shutil.which(candidate[0]):
+        if candidate[: len(ZIG_CC)] == ZIG_CC:
+            if importlib.util.find_spec("ziglang") is not None:
+                return [sys.executable, "-m", *candidate]
+        elif shutil.which(candidate[0]):
             return list(candidate)
     return None
 
@@ -181,7 +190,8 @@ def compile_binary(platform: Platform, sources: list[Path], include: list[Path],
     except (OSError, subprocess.TimeoutExpired) as exc:
         return f"{shlex.join(cmd)}: {exc}"
     if proc.returncode != 0:
-        raise RuntimeError(f"compiling the native {out.stem} for {platform.name} failed:\n{shlex.join(cmd)}\n{proc.stderr.strip()}")
+        what = f"compiling the native {out.stem} for {platform.name} failed"
+        raise RuntimeError(f"{what}:\n{shlex.join(cmd)}\n{proc.stderr.strip()}")
     return ""
 
 
@@ -238,7 +248,8 @@ def build_fmu(key: str, out_dir: Path, python_fmu: Path | None = None, platforms
 
 def missing_platforms() -> dict[str, str]:
     """Platforms whose compiler is missing here: name -> what to install."""
-    return {p.name: " or ".join(c[0] for c in p.compilers) for p in PLATFORMS if compiler(p) is None}
+    what = {"darwin64": "the Python package ziglang", "win64": "mingw-w64 (x86_64-w64-mingw32-gcc)"}
+    return {p.name: what.get(p.name, "cc") for p in PLATFORMS if compiler(p) is None}
 
 
 def default_out_dir() -> Path:

@@ -16,54 +16,6 @@
 #include "maglev_fmu_support.h"
 
 /* --- parameter problems ------------------------------------------------------------------- */
-void python_float_repr(double value, char *buf, int size)
-{
-    char sci[40], digits[20];
-    int prec, nd = 0, exponent, decpt, pos = 0, i;
-    const char *p;
-
-    if (size <= 0) return;
-    if (isnan(value)) { snprintf(buf, (size_t)size, "nan"); return; }
-    if (isinf(value)) { snprintf(buf, (size_t)size, value > 0 ? "inf" : "-inf"); return; }
-    /* Python's repr: the shortest digits that read back as the same double */
-    for (prec = 1; prec <= 17; prec++) {
-        snprintf(sci, sizeof sci, "%.*e", prec - 1, value);
-        if (strtod(sci, NULL) == value) break;
-    }
-    p = sci;
-    if (*p == '-') p++;
-    for (; *p && *p != 'e'; p++)
-        if (*p >= '0' && *p <= '9') digits[nd++] = *p;
-    exponent = atoi(p + 1);
-    while (nd > 1 && digits[nd - 1] == '0') nd--; /* "0e+00" and the zeros %.*e pads with */
-    digits[nd] = '\0';
-    decpt = exponent + 1;
-    char out[64];
-    if (signbit(value)) out[pos++] = '-';
-    if (decpt <= -4 || decpt > 16) { /* float_repr_style 'short': d.ddde+XX */
-        out[pos++] = digits[0];
-        if (nd > 1) {
-            out[pos++] = '.';
-            for (i = 1; i < nd; i++) out[pos++] = digits[i];
-        }
-        pos += snprintf(out + pos, sizeof out - (size_t)pos, "e%c%02d", exponent < 0 ? '-' : '+', abs(exponent));
-    } else if (decpt <= 0) { /* 0.000ddd */
-        out[pos++] = '0';
-        out[pos++] = '.';
-        for (i = 0; i < -decpt; i++) out[pos++] = '0';
-        for (i = 0; i < nd; i++) out[pos++] = digits[i];
-    } else { /* ddd.ddd, at least one digit after the point */
-        for (i = 0; i < decpt; i++) out[pos++] = i < nd ? digits[i] : '0';
-        out[pos++] = '.';
-        if (nd > decpt)
-            for (i = decpt; i < nd; i++) out[pos++] = digits[i];
-        else
-            out[pos++] = '0';
-    }
-    out[pos] = '\0';
-    snprintf(buf, (size_t)size, "%s", out);
-}
-
 static int is_listed(const char *name, const char *const *names)
 {
     for (; names && *names; names++)
@@ -79,7 +31,7 @@ int channel_parameter_problems(const char *const *names, const double *values, i
     int i, problems = 0;
 
     for (i = 0; i < n_values; i++) {
-        python_float_repr(values[i], repr, sizeof repr);
+        fmu_repr_float(values[i], repr, sizeof repr);
         text[0] = '\0';
         if (!isfinite(values[i]))
             snprintf(text, sizeof text, "%s = %s must be finite", names[i], repr);
@@ -746,7 +698,7 @@ fmi2Status model_do_step(Instance *inst, void *model, double t, double h)
         for (int i = 0; i < cc->n; i++)
             if (!isfinite(x[c][i])) {
                 fmu_log_error(inst, "t = %.6f s: controller state became non-finite", t + h);
-                return fmi2Error;
+                return fmi2Discard; /* as pythonfmu returns a step its do_step rejected */
             }
     memcpy(cc->x, x, sizeof x);
     inst->t = t + h;

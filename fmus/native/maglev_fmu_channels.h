@@ -60,8 +60,6 @@ typedef void (*ProblemSink)(void *ctx, const char *text);
 int channel_parameter_problems(const char *const *names, const double *values, int n_values,
                                const char *const *time_constants, const char *gains_reason, ProblemSink sink,
                                void *ctx);
-/* Python's repr() of a float into buf ("0.22", "1e-05", "nan", "-inf"): the texts of the problems. */
-void python_float_repr(double value, char *buf, int size);
 
 void measurements(const double *acc, const double *gap, Measurements y);
 void voltage(ChannelStates x, Measurements y, const StateSpace *ss, double *v);

@@ -104,6 +104,134 @@ void fmu_bad_parameter(const Instance *inst, const char *fmt, ...) {
     fmu_log(inst, fmi2Error, "%s: bad parameter: %s", inst->name, text);
 }
 
+/* --- Python's repr of a float and of a str, for the messages -------------------------------- */
+void fmu_repr_float(double x, char *buf, size_t size) {
+    char tmp[40], digits[24];
+    int n_digits = 0, exponent;
+    if (size == 0) return;
+    if (isnan(x)) {
+        snprintf(buf, size, "nan");
+        return;
+    }
+    if (isinf(x)) {
+        snprintf(buf, size, x < 0 ? "-inf" : "inf");
+        return;
+    }
+    if (x == 0.0) {
+        snprintf(buf, size, signbit(x) ? "-0.0" : "0.0");
+        return;
+    }
+    /* the shortest %.Ne that reads back as x has the digits of Python's repr (the nearest of
+     * the shortest) */
+    for (int precision = 0; precision < 17; precision++) {
+        snprintf(tmp, sizeof tmp, "%.*e", precision, x);
+        if (strtod(tmp, NULL) == x) break;
+    }
+    const char *c = tmp;
+    int negative = *c == '-';
+    if (negative) c++;
+    for (; *c && *c != 'e'; c++)
+        if (isdigit((unsigned char)*c)) digits[n_digits++] = *c;
+    while (n_digits > 1 && digits[n_digits - 1] == '0') n_digits--;
+    digits[n_digits] = '\0';
+    exponent = atoi(c + 1);
+    /* float_repr_style 'short': positional for 1e-4 <= |x| < 1e16, else with an exponent */
+    int decpt = exponent + 1;
+    char out[64];
+    size_t k = 0;
+    if (negative) out[k++] = '-';
+    if (decpt > -4 && decpt <= 16) {
+        if (decpt <= 0) {
+            out[k++] = '0';
+            out[k++] = '.';
+            for (int i = 0; i < -decpt; i++) out[k++] = '0';
+            for (int i = 0; i < n_digits; i++) out[k++] = digits[i];
+        } else if (decpt >= n_digits) {
+            for (int i = 0; i < n_digits; i++) out[k++] = digits[i];
+            for (int i = n_digits; i < decpt; i++) out[k++] = '0';
+            out[k++] = '.';
+            out[k++] = '0';
+        } else {
+            for (int i = 0; i < n_digits; i++) {
+                if (i == decpt) out[k++] = '.';
+                out[k++] = digits[i];
+            }
+        }
+        out[k] = '\0';
+    } else {
+        out[k++] = digits[0];
+        if (n_digits > 1) {
+            out[k++] = '.';
+            for (int i = 1; i < n_digits; i++) out[k++] = digits[i];
+        }
+        snprintf(out + k, sizeof out - k, "e%c%02d", exponent < 0 ? '-' : '+', exponent < 0 ? -exponent : exponent);
+    }
+    snprintf(buf, size, "%s", out);
+}
+
+/* Whether Python's str.isprintable() is false for the code point u > 0x7f: the control,
+ * format, separator and space characters (not Unicode's whole table: unassigned and private-use
+ * code points print as they are here). */
+static int unprintable(unsigned long u) {
+    static const unsigned long ranges[][2] = {
+        {0x80, 0xa0},       {0xad, 0xad},       {0x600, 0x605},     {0x61c, 0x61c},   {0x6dd, 0x6dd},
+        {0x70f, 0x70f},     {0x890, 0x891},     {0x8e2, 0x8e2},     {0x1680, 0x1680}, {0x180e, 0x180e},
+        {0x2000, 0x200f},   {0x2028, 0x202f},   {0x205f, 0x206f},   {0x3000, 0x3000}, {0xd800, 0xdfff},
+        {0xfeff, 0xfeff},   {0xfff9, 0xfffb},   {0x110bd, 0x110bd}, {0x110cd, 0x110cd}, {0x13430, 0x13438},
+        {0x1bca0, 0x1bca3}, {0x1d173, 0x1d17a}, {0xe0001, 0xe0001}, {0xe0020, 0xe007f},
+    };
+    for (size_t i = 0; i < sizeof ranges / sizeof ranges[0]; i++)
+        if (u >= ranges[i][0] && u <= ranges[i][1]) return 1;
+    return 0;
+}
+
+void fmu_repr_str(const char *s, char *buf, size_t size) {
+    if (size == 0) return;
+    char quote = (strchr(s, '\'') && !strchr(s, '"')) ? '"' : '\'';
+    size_t k = 0;
+#define PUT(ch)                            \
+    do {                                   \
+        if (k + 1 < size) buf[k++] = (ch); \
+    } while (0)
+    PUT(quote);
+    for (const unsigned char *c = (const unsigned char *)s; *c; c++) {
+        if (*c == '\\' || *c == (unsigned char)quote) {
+            PUT('\\');
+            PUT((char)*c);
+        } else if (*c == '\n' || *c == '\r' || *c == '\t') {
+            PUT('\\');
+            PUT(*c == '\n' ? 'n' : *c == '\r' ? 'r' : 't');
+        } else if (*c < 0x20 || *c == 0x7f) {
+            char hex[5];
+            snprintf(hex, sizeof hex, "\\x%02x", *c);
+            for (int i = 0; hex[i]; i++) PUT(hex[i]);
+        } else if (*c < 0x80) {
+            PUT((char)*c);
+        } else { /* a UTF-8 sequence: the character, or its escape where Python escapes it */
+            const int len = *c >= 0xf0 ? 4 : *c >= 0xe0 ? 3 : *c >= 0xc0 ? 2 : 1;
+            unsigned long u = len == 4 ? *c & 0x07u : len == 3 ? *c & 0x0fu : *c & 0x1fu;
+            int valid = len > 1;
+            for (int i = 1; i < len && valid; i++) {
+                valid = (c[i] & 0xc0) == 0x80;
+                u = (u << 6) | (c[i] & 0x3fu);
+            }
+            if (valid && unprintable(u)) {
+                char esc[24];
+                if (u < 0x100) snprintf(esc, sizeof esc, "\\x%02lx", u);
+                else if (u < 0x10000) snprintf(esc, sizeof esc, "\\u%04lx", u);
+                else snprintf(esc, sizeof esc, "\\U%08lx", u);
+                for (int i = 0; esc[i]; i++) PUT(esc[i]);
+            } else {
+                for (int i = 0; i < (valid ? len : 1); i++) PUT((char)c[i]);
+            }
+            if (valid) c += len - 1;
+        }
+    }
+    PUT(quote);
+#undef PUT
+    buf[k] = '\0';
+}
+
 /* --- finding variables ------------------------------------------------------------------------- */
 static const VariableInfo *require(Instance *inst, const char *name, VarType type) {
     const VariableInfo *v = find_variable(name);
@@ -581,9 +709,10 @@ fmi2Status fmi2ExitInitializationMode(fmi2Component c) {
     int problems = model_parameter_problems(inst, inst->model);
     InstanceData *d = (InstanceData *)inst;
     if (d->rate_outputs != NO_REF && fmu_secant_rates(inst) < 0) {
-        char kind[256];
+        char kind[256], quoted[4 * sizeof kind + 3]; /* repr: at most \xhh per byte, and quotes */
         rate_outputs_kind(inst, kind, sizeof kind);
-        fmu_bad_parameter(inst, "rate_outputs = '%s' must be one of ['secant', 'derivative']", kind);
+        fmu_repr_str(kind, quoted, sizeof quoted);
+        fmu_bad_parameter(inst, "rate_outputs = %s must be one of ['secant', 'derivative']", quoted);
         problems++;
     }
     if (problems) {

@@ -113,6 +113,11 @@ void fmu_bad_parameter(const Instance *inst, const char *fmt, ...);
 int fmu_resource_path(const Instance *inst, const char *relative, char *buf, size_t size);
 /* support.substeps: equal RK4 sub-steps so that none is longer than max_substep_s. */
 int fmu_substeps(double step_s, double max_substep_s);
+/* Python's repr() of a float ("0.001", "19000.0", "1e-05", "-0.0", "nan", "-inf": the shortest
+ * text that reads back) and of a str (quoted and escaped as Python does) into buf, cut to size:
+ * for the messages that quote parameter values as the Python FMUs do. */
+void fmu_repr_float(double x, char *buf, size_t size);
+void fmu_repr_str(const char *s, char *buf, size_t size);
 
 /* --- what each model defines (one model per binary) -------------------------------------------
  * model_create: allocate the model, find its variables, declare its signals and rate outputs;
@@ -125,7 +130,10 @@ int fmu_substeps(double step_s, double max_substep_s);
  * model_inputs_changed: input signal `signal` changed (-1: any): drop the outputs it reaches.
  * model_update_outputs: write the outputs at the current time into Instance.real (all but the
  *   rate outputs; with with_rates also those); the model caches them until a hook drops them.
- * model_do_step: one communication step from t of h [s]; fmi2Error after logging why.
+ * model_do_step: one communication step from t of h [s]; for a rejected step (a non-finite
+ *   state, a magnet on the rail) fmi2Discard after logging why, as pythonfmu returns for a
+ *   do_step that returns False; fmi2Error (logged) if it cannot step at all (bad parameters,
+ *   out of memory).
  * model_state_size/save/restore: the model's internal state as doubles (FMU state snapshots);
  *   restore gets what save wrote (n doubles), after the layer restored the variables. */
 void *model_create(Instance *inst);

@@ -144,7 +144,7 @@ static void build_params(const VehicleFmu *m, VehicleParams *p)
 static void add_problem(Problems *out, const char *fmt, const char *name, double value)
 {
     char repr[40];
-    vehicle_repr_float(value, repr, sizeof repr);
+    fmu_repr_float(value, repr, sizeof repr);
     snprintf(out->text[out->n++], PROBLEM_CHARS, fmt, name, repr);
 }
 

@@ -14,110 +14,7 @@
 #include <stdlib.h>
 #include <string.h>
 
-/* --- Python's repr of a float and of a str, for the messages ------------------------------------ */
-void vehicle_repr_float(double x, char *buf, size_t size)
-{
-    char digits[32], tmp[40];
-    int exponent = 0, n_digits = 0;
-    size_t pos = 0;
-
-    if (size == 0)
-        return;
-    if (isnan(x)) {
-        snprintf(buf, size, "nan");
-        return;
-    }
-    if (isinf(x)) {
-        snprintf(buf, size, x < 0 ? "-inf" : "inf");
-        return;
-    }
-    /* the shortest %.Ne that reads back as x: the digits repr prints */
-    for (int precision = 0; precision < 17; precision++) {
-        snprintf(tmp, sizeof tmp, "%.*e", precision, x);
-        if (strtod(tmp, NULL) == x)
-            break;
-    }
-    {
-        const char *s = tmp;
-        char *e;
-        if (*s == '-')
-            s++;
-        for (; *s && *s != 'e'; s++)
-            if (*s >= '0' && *s <= '9')
-                digits[n_digits++] = *s;
-        exponent = (int)strtol(s + 1, &e, 10);
-    }
-    while (n_digits > 1 && digits[n_digits - 1] == '0')
-        n_digits--;
-    digits[n_digits] = '\0';
-
-    char out[64];
-    if (signbit(x))
-        out[pos++] = '-';
-    if (exponent < -4 || exponent >= 16) { /* float_repr_style 'short': d.ddde+XX */
-        out[pos++] = digits[0];
-        if (n_digits > 1) {
-            out[pos++] = '.';
-            for (int i = 1; i < n_digits; i++)
-                out[pos++] = digits[i];
-        }
-        snprintf(out + pos, sizeof out - pos, "e%c%02d", exponent < 0 ? '-' : '+', abs(exponent));
-    } else if (exponent < 0) { /* 0.000ddd */
-        out[pos++] = '0';
-        out[pos++] = '.';
-        for (int i = 0; i < -exponent - 1; i++)
-            out[pos++] = '0';
-        for (int i = 0; i < n_digits; i++)
-            out[pos++] = digits[i];
-        out[pos] = '\0';
-    } else { /* ddd.ddd, always with a fraction ("19000.0") */
-        for (int i = 0; i <= exponent; i++)
-            out[pos++] = i < n_digits ? digits[i] : '0';
-        out[pos++] = '.';
-        if (n_digits > exponent + 1)
-            for (int i = exponent + 1; i < n_digits; i++)
-                out[pos++] = digits[i];
-        else
-            out[pos++] = '0';
-        out[pos] = '\0';
-    }
-    snprintf(buf, size, "%s", out);
-}
-
-/* repr() of a str (ASCII rules; other bytes as they are, as repr shows printable characters) */
-static void repr_str(const char *s, char *buf, size_t size)
-{
-    char quote = (strchr(s, '\'') && !strchr(s, '"')) ? '"' : '\'';
-    size_t pos = 0;
-
-#define PUT(c)                      \
-    do {                            \
-        if (pos + 1 < size)         \
-            buf[pos++] = (char)(c); \
-    } while (0)
-    if (size == 0)
-        return;
-    PUT(quote);
-    for (const unsigned char *c = (const unsigned char *)s; *c; c++) {
-        if (*c == '\\' || *c == (unsigned char)quote) {
-            PUT('\\');
-            PUT(*c);
-        } else if (*c == '\n' || *c == '\r' || *c == '\t') {
-            PUT('\\');
-            PUT(*c == '\n' ? 'n' : *c == '\r' ? 'r' : 't');
-        } else if (*c < 0x20 || *c == 0x7f) {
-            char hex[5];
-            snprintf(hex, sizeof hex, "\\x%02x", *c);
-            for (int i = 0; i < 4; i++)
-                PUT(hex[i]);
-        } else {
-            PUT(*c);
-        }
-    }
-    PUT(quote);
-    buf[pos] = '\0';
-#undef PUT
-}
+#include "maglev_fmu_support.h" /* fmu_repr_float, fmu_repr_str */
 
 /* --- derived electromagnetic constants (MODEL.md) ------------------------------------------------ */
 /* F_m0 = (m_c + 4 m_b) g / 16: each magnet carries 1/16 of the weight [N] */
@@ -184,14 +81,14 @@ int vehicle_check_params(const VehicleParams *p, char *out, size_t size)
         double x = checks[i].value;
         if (isfinite(x) && (checks[i].positive ? x > 0 : x >= 0))
             continue;
-        vehicle_repr_float(x, value, sizeof value);
+        fmu_repr_float(x, value, sizeof value);
         snprintf(text, sizeof text, "%s = %s must be a finite number %s", checks[i].name, value,
                  checks[i].positive ? "> 0" : ">= 0");
         append_problem(out, size, &used, &count, text);
     }
     if (!p->em_model || (strcmp(p->em_model, "linear") != 0 && strcmp(p->em_model, "nonlinear") != 0)) {
         char quoted[512];
-        repr_str(p->em_model ? p->em_model : "", quoted, sizeof quoted);
+        fmu_repr_str(p->em_model ? p->em_model : "", quoted, sizeof quoted);
         snprintf(text, sizeof text, "em_model = %s must be one of ('linear', 'nonlinear')", quoted);
         append_problem(out, size, &used, &count, text);
     }

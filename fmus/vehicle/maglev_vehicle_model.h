@@ -8,7 +8,8 @@
  * Python FMU runs (the Python's readable `respond`, `advance_reference`, ... are the same
  * equations summed another way). The prefix is not decoration: glibc exports a function `advance` (regexp.h), to
  * which an unprefixed global of that name binds in a library built without hidden visibility.
- * Nothing here knows about FMI; fmus/vehicle/maglev_vehicle_fmu.c is the FMU around it.
+ * Nothing here knows about FMI (the messages only borrow the layer's fmu_repr_float and
+ * fmu_repr_str); fmus/vehicle/maglev_vehicle_fmu.c is the FMU around it.
  *
  * Conventions (MODEL.md): SI units, vertical displacements positive downward, deviations
  * about static equilibrium, pitch such that a body point at offset d ahead of the body centre
@@ -134,10 +135,6 @@ typedef struct {
     double w_sensor[N_CIRCUITS];     /* [m] */
     double wdot_sensor[N_CIRCUITS];  /* [m/s] */
 } VehicleInputs;
-
-/* repr() of a Python float into buf ("0.001", "19000.0", "1e-05", "nan", "-inf"): the
- * messages quote parameter values as the Python FMU does. */
-void vehicle_repr_float(double x, char *buf, size_t size);
 
 /* The derived constants of VehicleParams (its properties). */
 double vehicle_static_magnet_force_n(const VehicleParams *p);
