@@ -22,7 +22,7 @@ The linux64 binary of each FMU is our loader (``fmus/loader/maglev_fmu_loader.c`
 here with the system C compiler) in front of pythonfmu's binary, which it ships beside it as
 ``<modelIdentifier>.pythonfmu.so``; ``resources/maglev_python.txt`` records the Python the FMU
 was built with (:func:`python_record`), which the loader starts in a host that has no Python
-of its own (docs/native.md). Without a C compiler the binary stays pythonfmu's, and
+of its own (docs/python_fmus_in_hosts.md). Without a C compiler the binary stays pythonfmu's, and
 ``maglev build`` prints the environment such a host needs (:func:`host_environment`).
 
 Use ``maglev build [--out DIR]`` or ``python -m fmus.build [--out DIR]``, or from Python
@@ -57,7 +57,7 @@ SUPPORT = HERE / "maglev_fmu_support.py"  # shipped in every FMU as FmuSpec.supp
 CHANNELS = HERE / "maglev_fmu_channels.py"  # shipped in the controller FMUs as <fmu>_fmu_channels
 # the project modules an FMU ships under names of its own: module -> suffix of the FMU's name
 SHARED_SUFFIX = {"maglev_fmu_support": "_fmu_support", "maglev_fmu_channels": "_fmu_channels"}
-LOADER = HERE / "loader" / "maglev_fmu_loader.c"  # the linux64 binary of every FMU (docs/native.md)
+LOADER = HERE / "loader" / "maglev_fmu_loader.c"  # the linux64 binary of every FMU (docs/python_fmus_in_hosts.md)
 LOADER_HEADERS = HERE / "loader" / "fmi2"
 PYTHON_RECORD = "maglev_python.txt"  # in resources/: the Python the FMU was built with, read by the loader
 # the import lines of the shared modules that stage_source rewrites (indented ones too)
@@ -557,7 +557,7 @@ def native_note() -> str | None:
         f"note: the FMUs' linux64 binaries are pythonfmu's alone: {reason}.\n"
         "  Python hosts (fmpy, libcosimpy, maglev) run them as they are; a host with no Python inside\n"
         f"  (a C or C++ tool) must be started with:\n  {env}\n"
-        "  (docs/native.md)"
+        "  (docs/python_fmus_in_hosts.md)"
     )
 
 

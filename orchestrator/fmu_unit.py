@@ -7,7 +7,7 @@ checks its variables, sets parameters, and makes the per-step calls (``getReal``
 run) are the errors of the co-simulation layer; both end with what the FMU logged last.
 
 pythonfmu's binaries have defects that a host must work around (docs/pythonfmu_defects.md);
-our own FMUs carry a loader that does it for any host (docs/native.md), and for other
+our own FMUs carry a loader that does it for any host (docs/python_fmus_in_hosts.md), and for other
 pythonfmu FMUs :class:`FmuUnit` does it here: it asks them for every log message (pythonfmu
 drops even the text of an exception otherwise), gives back the reference their instantiation
 drops, frees the FMU states it takes, and calls each library's ``finalizePythonInterpreter``

@@ -422,14 +422,12 @@ def run_here(master: str, ssp: Path | str, stop_time_s: float, step_s: float) ->
 
 
 def _built_system(ssp: Path | str):
-    """Our FMUs as built (defaults: the Fig. 7 case) with the archive's parameter values,
-    wired as a generic master wires them (the archive's links)."""
-    from fmus.build import ensure_fmus
+    """The archive's FMUs (extracted next to the run: a process of its own, :func:`run_in_subprocess`)
+    with its parameter values, wired as a generic master wires them (the archive's links)."""
     from orchestrator.system import SystemDescription, UnitSpec, default_connections
 
-    paths = ensure_fmus()
-    parameters = read_archive(ssp)["parameters"]
-    units = {unit: UnitSpec(paths[unit], parameters[unit]) for unit in STEP_ORDER}
+    archive = read_archive(ssp, tempfile.mkdtemp(prefix="maglev-archive-"))
+    units = {unit: UnitSpec(archive["fmus"][unit], archive["parameters"][unit]) for unit in STEP_ORDER}
     return SystemDescription(units=units, connections=default_connections(), step_order=list(STEP_ORDER))
 
 

@@ -1,4 +1,4 @@
-"""The native layer of our FMUs (docs/native.md, docs/pythonfmu_defects.md; issues 11 and 13).
+"""The native layer of our FMUs (docs/python_fmus_in_hosts.md, docs/pythonfmu_defects.md; issues 11 and 13).
 
 - A C host with an empty environment loads each FMU, runs it, and exits 0; it computes what a
   Python host computes, bit for bit.
@@ -199,7 +199,7 @@ def test_without_a_c_compiler_the_build_keeps_pythonfmu_binary_and_prints_the_en
         assert z.read("binaries/linux64/MaglevController.so") == PYTHONFMU_BINARY.read_bytes()
     assert not [n for n in names if n.endswith(".pythonfmu.so")]
     # with exactly that environment a C host loads and runs pythonfmu's binary (its exit is
-    # still pythonfmu's, docs/native.md)
+    # still pythonfmu's, docs/python_fmus_in_hosts.md)
     args, _ = host_arguments({"controller": fmu}, ("controller",), tmp_path)
     proc = subprocess.run([str(c_host), "20", "0.001", *args], env=host_env, capture_output=True, text=True, timeout=300)
     assert proc.stdout.count("MaglevController") == 4, proc.stderr[-2000:]
