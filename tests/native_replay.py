@@ -75,13 +75,15 @@ def recording() -> Iterator[dict[str, UnitRecord]]:
 class Twin:
     """One FMU instance driven by raw fmpy calls (no caching master in between)."""
 
-    def __init__(self, path: Path, parameters: dict[str, Any], name: str) -> None:
+    def __init__(self, path: Path, parameters: dict[str, Any], name: str, messages: list[str] | None = None) -> None:
         from fmpy import read_model_description
         from fmpy.fmi2 import FMU2Slave
 
         self.md = read_model_description(str(path))
         self.variables = {v.name: v for v in self.md.modelVariables}
-        self.messages: list[str] = []
+        self.messages: list[str] = (
+            [] if messages is None else messages
+        )  # what the FMU logged (a list given: also if __init__ fails)
         self.slave = FMU2Slave(
             guid=self.md.guid,
             unzipDirectory=unpack_fmu(path),

@@ -36,11 +36,12 @@ from orchestrator.foreign import RECORD, as_run_result, missed_targets, read_arc
 from orchestrator.master import run_cosim
 from orchestrator.scenario import SCENARIOS_DIR
 from orchestrator.system import system_for_scenario
-from tests.native_replay import recording, replay
+from tests.native_replay import Twin, recording, replay
 
 ROOT = Path(__file__).resolve().parents[1]
 FIG7 = SCENARIOS_DIR / "fig7_kimm02_300kmh.toml"
 KEYS = list(native_build.SPECS)
+PROFILE_CSV = Path(__file__).resolve().parent / "data" / "wavy_profile.csv"  # x_m, z_r_mm: two wavelengths, 0..200 m
 
 pytestmark = pytest.mark.skipif(native_build.compiler(native_build.PLATFORMS[0]) is None, reason="no C compiler")
 
@@ -116,6 +117,17 @@ REPLAY_CASES = {
         0,
     ),  # fmt: skip
     "contact": ({"irregularity": {"scale": 4.0, "fade_in_m": 0.0}, "run": {"speed_kmh": 500.0}}, 150.0, "gauss-seidel", 0),
+    # a user's profile file, another girder (Table 4 ratio 2000, 3 modes), 200 km/h: the guideway's other parameters
+    "user-profile": (
+        {
+            "irregularity": {"file": str(PROFILE_CSV), "profile": None, "fade_in_m": 4.0},
+            "guideway": {"deflection_ratio": 2000, "n_modes": 3},
+            "run": {"speed_kmh": 200.0, "run_length_m": 60.0},
+        },
+        60.0,
+        "gauss-seidel",
+        0,
+    ),  # fmt: skip
 }
 
 
@@ -161,6 +173,71 @@ def test_native_units_match_python_units_call_for_call(
         assert errors[0] == errors[1], errors
         if case == "contact" and unit == "vehicle":
             assert out.failed_steps[1] and errors[1], "the contact is detected by both"
+
+
+# --- parameters and states -------------------------------------------------------------------------
+BAD_PARAMETERS = [
+    ("vehicle", {"z0": -0.001}),
+    ("vehicle", {"em_model": "quadratic", "car_mass": float("nan")}),
+    ("vehicle", {"rate_outputs": " Smooth "}),
+    ("guideway", {"profile": "KIMM09"}),
+    ("guideway", {"n_spans": 3, "monitor_span": 4}),
+    ("guideway", {"deflection_ratio": 1234, "profile_scale": -1.0}),
+    ("guideway", {"profile": str(Path(__file__).resolve().parent / "data" / "no_such_profile.csv")}),
+    ("controller", {"T4": 0.0, "k1": float("inf")}),
+    ("pid_controller", {"kd": -5.0}),
+]
+
+
+@pytest.mark.parametrize(("key", "parameters"), BAD_PARAMETERS)
+def test_native_fmu_refuses_bad_parameters_with_the_python_messages(
+    python_fmus: dict[str, Path], native_fmus: dict[str, Path], key: str, parameters: dict
+) -> None:
+    from fmpy.fmi1 import FMICallException
+
+    logged = {}
+    for kind, fmus in (("python", python_fmus), ("native", native_fmus)):
+        messages: list[str] = []
+        with pytest.raises(FMICallException, match="fmi2ExitInitializationMode"):
+            Twin(fmus[key], parameters, key, messages)
+        logged[kind] = [m for m in messages if "bad parameter" in m]
+    print(logged["native"])
+    assert logged["native"] and logged["native"] == logged["python"]
+
+
+@pytest.mark.parametrize("key", KEYS)
+def test_native_fmu_state_rollback_and_serialisation(native_fmus: dict[str, Path], key: str) -> None:
+    twin = Twin(native_fmus[key], {"x_car0": 5.0} if key == "guideway" else {}, key)
+    inputs = [v.valueReference for v in twin.md.modelVariables if v.causality == "input"]
+    rng = np.random.default_rng(1)
+
+    def run(k0: int, n: int) -> np.ndarray:
+        rows = []
+        for k in range(k0, k0 + n):
+            twin.slave.setReal(inputs, list(1e-3 * rng.standard_normal(len(inputs)) if k % 3 else np.zeros(len(inputs))))
+            twin.do(("step", k * 1e-3, 1e-3))
+            rows.append(twin.all_outputs())
+        return np.array(rows)
+
+    try:
+        run(0, 5)
+        state = twin.slave.getFMUstate()
+        rng_state = rng.bit_generator.state
+        first = run(5, 10)
+        twin.slave.setFMUstate(state)
+        rng.bit_generator.state = rng_state
+        assert np.array_equal(first, run(5, 10))
+        blob = twin.slave.serializeFMUstate(state)
+        twin.slave.freeFMUstate(state)
+        run(15, 3)
+        restored = twin.slave.deSerializeFMUstate(bytes(blob))
+        twin.slave.setFMUstate(restored)
+        twin.slave.freeFMUstate(restored)
+        rng.bit_generator.state = rng_state
+        assert np.array_equal(first, run(5, 10))
+        assert not np.array_equal(first[0], first[-1])
+    finally:
+        twin.free()
 
 
 # --- whole co-simulations -----------------------------------------------------------------------
