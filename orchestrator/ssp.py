@@ -232,6 +232,9 @@ def export_ssp(
     return out
 
 
+NATIVE_LAYER_SOURCE = "sources/maglev_fmu_support.c"  # in every native FMU of this project (fmus/native/build.py)
+
+
 def with_start_values(
     fmu: Path, values: dict[str, Any], described: _Described, experiment: tuple[float, float] | None = None
 ) -> bytes:
@@ -251,7 +254,9 @@ def with_start_values(
     buffer = io.BytesIO()
     with zipfile.ZipFile(fmu) as src, zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED) as dst:
         names = src.namelist()
-        ours = any(name.endswith("_fmu_support.py") and name.startswith("resources/maglev_") for name in names)
+        ours = NATIVE_LAYER_SOURCE in names or any(
+            name.endswith("_fmu_support.py") and name.startswith("resources/maglev_") for name in names
+        )
         for item in src.infolist():
             data = src.read(item.filename)
             if item.filename == "modelDescription.xml":
