@@ -8,8 +8,8 @@ Run by hand, not in CI (prints a Markdown table; figures from one run, on a shar
    wall time per macro step and real-time factor, the least of ``--repeat`` runs. With the
    native FMUs, how much of it is our master's own Python (the time outside the FMI calls).
 2. ecos (ecospy) and libcosim (libcosimpy's SSP loader) on ``maglev export-ssp`` archives of
-   either kind: each run in a fresh process; the cost per step is the difference between a run
-   of the whole scenario and a run of 10 steps, divided by the steps between (start-up cancels).
+   either kind, each in a fresh process: the whole run (after 10 steps) in one call of the
+   tool's own stepping loop, nothing recorded, timed.
 3. A C host (tests/data/fmi2_c_master.c, compiled here) from process start to the end of the
    first step of the three native FMUs, unpacked to a new folder, with an empty HOME and no
    cache anywhere, and the same for a whole run (per-step cost with no Python at all).
@@ -43,37 +43,70 @@ def _timed(fn, spent: list[float]):  # noqa: ANN001, ANN202 - wraps a ctypes fun
 
 
 def our_master(scenario: object, kind: str, repeat: int) -> tuple[float, float]:
-    """(seconds per macro step, of it outside the FMUs' calls) of our master, the least of ``repeat``."""
+    """(seconds per macro step, of it outside the FMUs' calls) of our master: the least of
+    ``repeat`` plain runs, and the FMI calls' share timed in one more run (the timing adds its
+    own cost to that run only)."""
     import maglev
     from orchestrator.fmu_unit import FmuUnit
 
-    start = FmuUnit.start
-    best, outside = float("inf"), float("nan")
-    for _ in range(repeat):
-        spent = [0.0]
+    best = min(maglev.run(scenario, fmus=kind, progress=False).wall_time_s for _ in range(repeat))
+    start, spent = FmuUnit.start, [0.0]
 
-        def timing_start(self, t0, spent=spent):  # noqa: ANN001, ANN202
-            start(self, t0)
-            self._get_real, self._set_real, self._step = (_timed(f, spent) for f in (self._get_real, self._set_real, self._step))
+    def timing_start(self, t0):  # noqa: ANN001, ANN202
+        start(self, t0)
+        self._get_real, self._set_real, self._step = (_timed(f, spent) for f in (self._get_real, self._set_real, self._step))
 
-        FmuUnit.start = timing_start
-        try:
-            result = maglev.run(scenario, fmus=kind, progress=False)
-        finally:
-            FmuUnit.start = start
-        n = len(result.time) - 1
-        if result.wall_time_s / n < best:
-            best, outside = result.wall_time_s / n, (result.wall_time_s - spent[0]) / n
-    return best, outside
+    FmuUnit.start = timing_start
+    try:
+        result = maglev.run(scenario, fmus=kind, progress=False)
+    finally:
+        FmuUnit.start = start
+    n = len(result.time) - 1
+    return best / n, best / n - spent[0] / n
 
 
-def foreign(master: str, ssp: Path, stop_s: float, step_s: float) -> float:
-    """Seconds per step of ``master`` on ``ssp``: (whole run - 10 steps) / steps between."""
-    from orchestrator.foreign import run_in_subprocess
+FOREIGN_RUN = {
+    # each: the archive, loaded and initialised, 10 steps, then the timed steps in one call
+    "libcosim": """
+import sys, time
+from libcosimpy.CosimExecution import CosimExecution
+from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
+log_output_level(CosimLogLevel.ERROR)
+ssp, n, h = sys.argv[1], int(sys.argv[2]), float(sys.argv[3])
+execution = CosimExecution.from_ssp_file(ssp, int(round(h * 1e9)))
+assert execution.step(10)
+t0 = time.perf_counter()
+assert execution.step(n)
+print((time.perf_counter() - t0) / n)
+""",
+    "ecos": """
+import sys, time
+sys.path.insert(0, sys.argv[4])
+from orchestrator.foreign import load_tbb
+load_tbb()
+from ecospy import EcosLib, EcosSimulation
+EcosLib.set_log_level("warn")
+ssp, n, h = sys.argv[1], int(sys.argv[2]), float(sys.argv[3])
+sim = EcosSimulation(ssp_path=ssp, step_size=h)
+assert sim.init(parameter_set="scenario")
+sim.step(10)
+t0 = time.perf_counter()
+sim.step(n)
+print((time.perf_counter() - t0) / n)
+sim.terminate()
+sim.free()
+""",
+}
 
-    short = float(run_in_subprocess(master, ssp, 10 * step_s, step_s)["wall_time_s"])
-    whole = float(run_in_subprocess(master, ssp, stop_s, step_s)["wall_time_s"])
-    return (whole - short) / (round(stop_s / step_s) - 10)
+
+def foreign(master: str, ssp: Path, steps: int, step_s: float) -> float:
+    """Seconds per step of ``master`` on ``ssp``: ``steps`` steps in one call, in a fresh process
+    (no recording: the master's own cost and the FMUs')."""
+    cmd = [sys.executable, "-c", FOREIGN_RUN[master], str(ssp), str(steps), repr(step_s), str(ROOT)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ssp.parent, timeout=1800)
+    if proc.returncode != 0:
+        raise RuntimeError(f"{master} failed:\n{proc.stderr[-2000:]}")
+    return float(proc.stdout.strip().splitlines()[-1])
 
 
 def c_host(ssp: Path, work: Path, steps: int) -> float:
@@ -131,7 +164,8 @@ def main(argv: list[str] | None = None) -> int:
             if available(master) is not None:
                 continue
             for kind in ("python", "native"):
-                rows.append((f"{master} (generic Jacobi), {kind} FMUs", foreign(master, ssp[kind], stop, h), None))
+                steps = scenario.steps_of(h) - 10
+                rows.append((f"{master} (generic Jacobi), {kind} FMUs", foreign(master, ssp[kind], steps, h), None))
         first = min(c_host(ssp["native"], work, 1) for _ in range(3))
         whole = c_host(ssp["native"], work, scenario.steps_of(h))
         rows.append(("C host (generic Jacobi), native FMUs, env -i", (whole - first) / (scenario.steps_of(h) - 1), None))

@@ -236,7 +236,10 @@ def run_ecos_cli(ssp: Path | str, stop_time_s: float, step_s: float) -> dict[str
         env.update({k: os.environ[k] for k in ("HOME", "XDG_CACHE_HOME") if k in os.environ})
         if tbb is not None:
             env["LD_LIBRARY_PATH"] = str(tbb)
-        cmd = [str(exe), "simulate", "--path", archive.name, "--stopTime", repr(n * step_s), "--stepSize", repr(step_s)]
+        # half a step beyond the last: ecos adds up t += h, and 9000 steps of 1 ms end a rounding
+        # short of 9.0 s, so a stop time of exactly n h records n - 1 steps
+        stop = repr((n + 0.5) * step_s)
+        cmd = [str(exe), "simulate", "--path", archive.name, "--stopTime", stop, "--stepSize", repr(step_s)]
         cmd += ["--parameterSet", PARAMETER_SET, "--noParallel", "--logLevel", "warn"]
         proc = subprocess.run(cmd, cwd=tmp, env=env, capture_output=True, text=True, timeout=1800, stdin=subprocess.DEVNULL)
         record = Path(tmp) / "system.csv"
@@ -247,8 +250,9 @@ def run_ecos_cli(ssp: Path | str, stop_time_s: float, step_s: float) -> dict[str
         column = {name.partition("[REAL]")[0]: i for i, name in enumerate(header) if name.endswith("[REAL]")}
         used = [column[ident] for _key, ident in ECOS_RECORD]  # Real columns only (String parameters are logged too)
         rows = np.loadtxt(record, delimiter=",", skiprows=2, usecols=used, ndmin=2)  # row 0: the initial point
-    if rows.shape[0] != n:
+    if rows.shape[0] < n:
         raise RuntimeError(f"ecos simulate recorded {rows.shape[0]} steps, expected {n}")
+    rows = rows[:n]
     out = {key: rows[:, i].copy() for i, (key, _ident) in enumerate(ECOS_RECORD)}
     out["time"] = step_s * np.arange(1, n + 1)
     return out

@@ -80,8 +80,8 @@ def test_ecos_meets_the_targets(ecos_quick) -> None:
 
 def test_ecos_command_line_tool_runs_the_archive_with_no_python_in_its_environment(quick_case, ecos_quick) -> None:
     """``ecos simulate`` (a C++ host) with only PATH, tbb's folder and the cache locations in
-    its environment: the FMUs' loader finds their Python, the run exits 0 (no abort at exit),
-    and it records what ecospy records, to the 6 decimals of its CSV."""
+    its environment: the archive's native FMUs need nothing else, the run exits 0, and it
+    records what ecospy records, to the 6 decimals of its CSV."""
     data, diff = run_against_monolithic("ecos-cli", quick_case)
     assert not missed_targets(diff), diff
     for key, values in ecos_quick["data"].items():
@@ -105,6 +105,13 @@ def test_fmu_container_meets_the_targets(quick_case) -> None:
 @pytest.mark.skipif(importlib.util.find_spec("ecospy") is None, reason="ecospy is not installed")
 def test_ecos_meets_the_targets_on_fig7(fig7_case) -> None:
     _data, diff = run_against_monolithic("ecos", fig7_case)
+    assert not missed_targets(diff), diff
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(importlib.util.find_spec("ecospy") is None, reason="ecospy is not installed")
+def test_ecos_command_line_tool_meets_the_targets_on_fig7(fig7_case) -> None:
+    _data, diff = run_against_monolithic("ecos-cli", fig7_case)
     assert not missed_targets(diff), diff
 
 
