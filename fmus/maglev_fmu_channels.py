@@ -135,6 +135,7 @@ class ChannelController(support.MaglevSlave):
 
     N_CHANNELS = 8
     CACHE_SIZE = 8  # step sizes whose exact step matrices are kept (a master rarely uses more)
+    REQUIRED_MODULES = ("scipy.linalg",)  # discretise's matrix exponential, at the first step or voltage_rate
     PARAMS: type
     N_STATES: int
     FEEDTHROUGH: tuple[str, ...]

@@ -85,6 +85,9 @@ def _jit_wanted() -> bool:
         import numba
 
         version = tuple(int(part) for part in numba.__version__.split(".")[:2])
+        # numba compiles (and loads from its cache) matrix products against scipy's BLAS: in a
+        # Python with numba but no scipy every kernel with a product would fail at its first call
+        import scipy.linalg.cython_blas  # noqa: F401
     except Exception:  # noqa: BLE001 - missing, broken (e.g. built for another numpy) or odd version
         return False
     return version >= NUMBA_MIN
@@ -323,6 +326,28 @@ DEFAULT_STEP_S = 1e-3  # the DefaultExperiment's step: the step an FMU expects b
 RATE_OUTPUT_KINDS = ("secant", "derivative")
 
 
+def missing_modules(names: tuple[str, ...]) -> list[str]:
+    """The modules of ``names`` that this Python cannot import, each with the reason
+    (``"scipy.linalg (No module named 'scipy')"``); empty when all import."""
+    missing = []
+    for name in names:
+        try:
+            importlib.import_module(name)
+        except Exception as exc:  # noqa: BLE001 - missing, or broken (e.g. built for another numpy)
+            missing.append(f"{name} ({exc})")
+    return missing
+
+
+def missing_modules_text(instance: str, missing: list[str]) -> str:
+    """What an FMU says when the Python that runs it lacks modules it needs."""
+    python = f"Python {sys.version.split()[0]} at {sys.prefix}"
+    return (
+        f"{instance}: the Python that runs this FMU ({python}) cannot import what the FMU needs: "
+        f"{'; '.join(missing)}. Install them into that Python (e.g. pip install numpy scipy), or use the "
+        "native FMU, which needs no Python"
+    )
+
+
 def substeps(step_s: float, max_substep_s: float) -> int:
     """Number of equal RK4 sub-steps so that none is longer than ``max_substep_s``."""
     return max(1, math.ceil(step_s / max_substep_s - 1e-9))
@@ -429,9 +454,16 @@ class MaglevSlave(Fmi2Slave):
     """
 
     author = "maglev-cosim"
+    # Modules the FMU imports only later (in exitInitializationMode, doStep or getReal), beyond
+    # numpy and pythonfmu (imported with this module): checked at instantiation, so that a host
+    # Python without them fails at once, naming them, not at the first step. A subclass adds its own.
+    REQUIRED_MODULES: tuple[str, ...] = ()
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(**kwargs)
+        missing = missing_modules(self.REQUIRED_MODULES)
+        if missing:  # pythonfmu logs the exception's text through the FMI logger, then fmi2Instantiate returns NULL
+            raise ImportError(missing_modules_text(self.instance_name, missing))
         self.units: dict[str, str] = {}  # variable name -> unit, added to the XML by fmus/build.py
         self._par: dict[str, Any] = {}
         self._t0 = 0.0

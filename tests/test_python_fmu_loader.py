@@ -183,6 +183,49 @@ def test_c_host_learns_which_module_is_missing(fmus: dict[str, Path], c_host: Pa
     assert re.search(r"maglev-loader: the FMU's Python code failed in Python 3\.\d+\.\d+ \(.*libpython", proc.stderr)
 
 
+def record_edit(line_edits: dict[str, object]):
+    """An edit of resources/maglev_python.txt: ``{key: function of the old value}``."""
+
+    def edit(text: str) -> str:
+        lines = []
+        for line in text.splitlines():
+            key, sep, value = line.partition("=")
+            lines.append(f"{key}={line_edits[key](value)}" if sep and key in line_edits else line)
+        return "\n".join(lines) + "\n"
+
+    return edit
+
+
+def test_c_host_is_told_when_the_recorded_python_is_gone(
+    fmus: dict[str, Path], c_host: Path, loader: None, tmp_path: Path
+) -> None:
+    """The venv the FMU was built with deleted (its executable and site-packages gone): the loader
+    still starts the recorded libpython, which then takes its modules from whatever it finds, and
+    says so once, as a warning naming what is missing and what it runs with. A PYTHONHOME that is
+    gone is a clean error (Python itself would abort the host process)."""
+    record = "resources/" + build.PYTHON_RECORD
+    venv_gone = patched(
+        fmus["vehicle"],
+        tmp_path / "maglev_vehicle.fmu",
+        record,
+        record_edit({"executable": lambda v: "/maglev-gone/bin/python", "path": lambda v: f"/maglev-gone/site-packages:{v}"}),
+    )
+    args, _ = host_arguments({"vehicle": venv_gone}, ("vehicle",), tmp_path)
+    proc = subprocess.run([str(c_host), "3", "0.001", *args], env={}, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    warnings = [line for line in proc.stderr.splitlines() if "built with is gone in part" in line]
+    assert len(warnings) == 1, proc.stderr[-3000:]
+    assert "status 1 maglev-loader" in warnings[0]  # fmi2Warning
+    assert "(missing: /maglev-gone/bin/python, /maglev-gone/site-packages); it runs in Python 3." in warnings[0]
+    assert re.search(r"with what is left of its module path \(/[^)]*\) and that Python's own site-packages", warnings[0])
+
+    home_gone = patched(fmus["vehicle"], tmp_path / "home_gone.fmu", record, record_edit({"home": lambda v: "/maglev-gone"}))
+    args, _ = host_arguments({"vehicle": home_gone}, ("vehicle",), tmp_path)
+    proc = subprocess.run([str(c_host), "3", "0.001", *args], env={}, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 1 and "fmi2Instantiate of MaglevVehicle returned NULL" in proc.stderr, proc.stderr[-3000:]
+    assert "the Python this FMU was built with is gone: its PYTHONHOME /maglev-gone does not exist" in proc.stderr
+
+
 def test_without_a_c_compiler_the_build_keeps_pythonfmu_binary_and_prints_the_environment(c_host: Path, tmp_path: Path) -> None:
     env = dict(os.environ, CC=str(tmp_path / "no-such-cc"))
     cmd = [sys.executable, "-m", "orchestrator.cli", "build", "--out", str(tmp_path), "--only", "controller"]
@@ -353,6 +396,61 @@ def test_a_missing_module_in_our_fmu_is_named_through_the_loader(fmus: dict[str,
     assert "CosimError: controller (maglev_controller.fmu): fmi2Instantiate failed" in proc.stderr, proc.stderr[-2000:]
     assert "No module named 'maglev_missing_module'" in proc.stderr
     assert "the FMU's Python code failed in the Python interpreter of the host process" in proc.stderr
+
+
+INSTANTIATE_EACH = textwrap.dedent(
+    """
+    import json, sys
+    from fmpy import extract, read_model_description
+    from fmpy.fmi2 import FMU2Slave, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE
+    out = {}
+    for fmu in sys.argv[1:]:
+        log = []
+        cb = fmi2CallbackFunctions()
+        cb.logger = fmi2CallbackLoggerTYPE(lambda env, name, status, cat, msg: log.append(msg.decode()))
+        md = read_model_description(fmu)
+        s = FMU2Slave(guid=md.guid, unzipDirectory=extract(fmu), modelIdentifier=md.coSimulation.modelIdentifier,
+                      instanceName="u")
+        try:
+            s.instantiate(callbacks=cb, loggingOn=False)
+        except Exception as exc:
+            out[md.coSimulation.modelIdentifier] = {"instantiated": False, "log": log, "error": str(exc)}
+            continue
+        s.setupExperiment(startTime=0.0)
+        s.enterInitializationMode()
+        s.exitInitializationMode()
+        s.doStep(0.0, 0.001)
+        s.terminate()
+        s.freeInstance()
+        out[md.coSimulation.modelIdentifier] = {"instantiated": True, "log": log}
+    print(json.dumps(out))
+    """
+)
+
+
+def test_a_python_without_scipy_is_named_when_the_fmu_is_instantiated(fmus: dict[str, Path], tmp_path: Path) -> None:
+    """A host Python that lacks scipy (here a package ``scipy`` on PYTHONPATH that cannot be
+    imported): the guideway (its spline) and the controller (its matrix exponential) fail at
+    fmi2Instantiate, naming the module and the Python, through the FMI logger; before, they
+    failed only at fmi2ExitInitializationMode or the first doStep. The vehicle needs numpy only
+    and runs."""
+    stub = tmp_path / "stub" / "scipy"
+    stub.mkdir(parents=True)
+    (stub / "__init__.py").write_text("raise ImportError('scipy is not installed here (a test stub)')\n")
+    env = {**os.environ, "PYTHONPATH": str(tmp_path / "stub")}
+    keys = ("vehicle", "guideway", "controller")
+    proc = subprocess.run(
+        [sys.executable, "-c", INSTANTIATE_EACH, *(str(fmus[k]) for k in keys)],
+        capture_output=True, text=True, timeout=300, cwd=tmp_path, env=env,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    got = json.loads(proc.stdout.splitlines()[-1])
+    assert got["MaglevVehicle"]["instantiated"], got["MaglevVehicle"]
+    for ident, module in (("MaglevGuideway", "scipy.interpolate"), ("MaglevController", "scipy.linalg")):
+        assert not got[ident]["instantiated"], f"{ident} instantiated in a Python without scipy"
+        log = "\n".join(got[ident]["log"])
+        assert f"{module} (scipy is not installed here (a test stub))" in log, log
+        assert re.search(r"u: the Python that runs this FMU \(Python 3\.\d+\.\d+ at ", log), log
 
 
 def test_loader_logs_errors_with_logging_off_and_frees_a_failed_instance_safely(

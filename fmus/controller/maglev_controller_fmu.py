@@ -37,7 +37,7 @@ PARAM_TEXT = {
 class MaglevController(channels.ChannelController):
     """Eight UTM-01 channels: measured (acc, gap) of each circuit in, voltage deviation out."""
 
-    description = "UTM-01 levitation controller, one channel per magnet circuit (MODEL.md, Table 1)"
+    description = "UTM-01 levitation controller, one channel per magnet circuit (Table 1 of Min, Lee and Kim; docs/equations.md)"
     PARAMS = model.ControllerParams
     N_STATES = model.N_ESTIMATOR
     FEEDTHROUGH = ("acc",)  # D = [k1, 0]

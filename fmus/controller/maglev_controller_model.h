@@ -2,7 +2,7 @@
  *
  * The C twin of fmus/controller/maglev_controller_model.py (and of the PARAMS / N_STATES /
  * matrices of its FMU wrapper, maglev_controller_fmu.py, through channel_model()). Each channel
- * is the linear state-space system (MODEL.md, Table 1 of the paper)
+ * is the linear state-space system (docs/equations.md, Table 1 of the paper)
  *
  *     x' = As x + Ls y,     dv = Cs x + Ds y,     y = (a, g)
  *
@@ -32,7 +32,7 @@ extern const char *const CONTROLLER_PARAM_NAMES[N_CONTROLLER_PARAMS];
 ControllerParams controller_params(const double *values);
 /* A readable message for every impossible value (to sink): all finite, the time constants T > 0. */
 int check_params(const ControllerParams *p, ProblemSink sink, void *ctx);
-/* As, Ls and the voltage law of Eq. 26, with MODEL.md's reconstruction of Eq. 22a. */
+/* As, Ls and the voltage law of Eq. 26, with the reconstruction of Eq. 22a in docs/equations.md. */
 void utm01_matrices(const ControllerParams *p, StateSpace *ss);
 
 #endif

@@ -1,14 +1,14 @@
 """The UTM-01 levitation controller: 8 independent channels, one per circuit.
 
 Single source of truth for the controller, used by its FMU and the monolithic reference.
-Each channel is the linear state-space system (MODEL.md, Table 1 of the paper)
+Each channel is the linear state-space system (docs/equations.md, Table 1 of the paper)
 
     x' = As x + Ls y,     dv = Cs x + Ds y,     y = (a, g)
 
 with ``a`` the absolute sensor acceleration [m/s^2, down +], ``g`` the sensor gap deviation
 [m] and ``dv`` the voltage deviation [V]. The matrices are built in one function,
 :func:`utm01_matrices`, so that they can be replaced (the paper's As is scrambled in the
-source; MODEL.md gives the reconstruction used here) or a whole other controller used.
+source; docs/equations.md gives the reconstruction used here and why) or a whole other controller used.
 """
 
 from __future__ import annotations
@@ -67,7 +67,7 @@ def check_params(p: ControllerParams) -> list[str]:
 
 
 def utm01_matrices(p: ControllerParams) -> StateSpace:
-    """As, Ls and the voltage law of Eq. 26, with MODEL.md's reconstruction of Eq. 22a."""
+    """As, Ls and the voltage law of Eq. 26, with the reconstruction of Eq. 22a in docs/equations.md."""
     A = np.zeros((5, 5))
     B = np.zeros((5, 2))
     # x1' = (V2 (x2 - x1) + x3) / T2

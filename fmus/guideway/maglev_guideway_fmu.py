@@ -39,7 +39,7 @@ FIG7_N_SPANS = 30
 FIG7_MONITOR_SPAN = 15
 N_POINTS = 8  # gap sensors of the vehicle
 DEFAULT_SPEED_M_S = 300.0 / 3.6
-# Default geometry of the vehicle (MODEL.md): bogie centres a_j plus magnet offsets e_k and
+# Default geometry of the vehicle (docs/equations.md): bogie centres a_j plus magnet offsets e_k and
 # sensor offsets s_s. The master sets these from the vehicle it couples; tests check that
 # the defaults agree with maglev_vehicle_model.
 _BOGIES = (-3.75, -1.25, 1.25, 3.75)
@@ -52,7 +52,8 @@ NAMED_PROFILES = {**model.ROUGHNESS_SCALES, "NONE": 0.0}
 class MaglevGuideway(support.MaglevSlave):
     """Line of simply supported girders with surface irregularity, loaded by 16 moving magnets."""
 
-    description = "Simply supported guideway spans (modal superposition) with surface irregularity (MODEL.md)"
+    description = "Simply supported guideway spans (modal superposition) with surface irregularity (docs/equations.md)"
+    REQUIRED_MODULES = ("scipy.interpolate",)  # the irregularity's spline (model.Irregularity), made at initialisation
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(**kwargs)

@@ -8,7 +8,7 @@
  * spells them out. Nothing here knows about FMI (the messages only borrow the layer's
  * fmu_repr_float and fmu_repr_str); fmus/guideway/maglev_guideway_fmu.c is the FMU around it.
  *
- * Conventions (MODEL.md): track coordinate x [m], the first span starts at x = 0, a rigid
+ * Conventions (docs/equations.md): track coordinate x [m], the first span starts at x = 0, a rigid
  * approach before it and rigid ground after the last span; deflections positive downward. Each
  * span has n_modes mass-normalised modes phi_n(x) = sqrt(2/(m L)) sin(n pi x_local / L) and the
  * modal equations qdd + 2 xi omega qd + omega^2 q = sum_k phi_n(x_k) F_k (F_k down on the rail).

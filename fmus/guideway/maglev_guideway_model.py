@@ -3,7 +3,7 @@
 Single source of truth for the guideway, used by its FMU and the monolithic reference.
 Needs numpy and scipy only, so it can be shipped inside the FMU's resources.
 
-Conventions (``MODEL.md``): track coordinate ``x`` [m], first span starts at ``x = 0``,
+Conventions (docs/equations.md): track coordinate ``x`` [m], first span starts at ``x = 0``,
 rigid approach before it and rigid ground after the last span; deflections positive
 **downward**. Each span has ``n_modes`` mass-normalised modes
 ``phi_n(x) = sqrt(2/(m L)) sin(n pi x_local / L)`` and modal equations
@@ -395,7 +395,7 @@ def static_midspan_response(
     equal loads ``load_n`` at ``load_offsets_m`` from a moving reference point.
 
     Same modal truncation as the dynamic model: q_n = sum_k phi_n(x_k) F / omega_n^2.
-    This is the static reference of the DAF (MODEL.md).
+    This is the static reference of the DAF (docs/equations.md).
     """
     single = GuidewayParams(
         span_length_m=p.span_length_m,
@@ -454,7 +454,7 @@ class Irregularity:
     """Surface irregularity z_r(x) [m] and its slope, smooth (C2 cubic spline).
 
     Zero before ``start_m`` (the rigid approach) and faded in with a half-cosine over
-    ``fade_in_m`` so the vehicle does not start with a gap error it never had (MODEL.md).
+    ``fade_in_m`` so the vehicle does not start with a gap error it never had (docs/equations.md).
     Beyond the last sample it is zero, but the scenario refuses runs that go there.
     """
 

@@ -18,7 +18,10 @@
  *     starts has no signal handlers (Py_InitializeEx(0)) and is never finalised: pythonfmu
  *     would call Py_Finalize at exit, and extension modules crash in it (scipy's _uarray
  *     frees a type it still references: a segfault in every C host that ran the guideway);
- *     its output is unbuffered (PYTHONUNBUFFERED), so nothing is lost at exit;
+ *     its output is unbuffered (PYTHONUNBUFFERED), so nothing is lost at exit. If that Python's
+ *     PYTHONHOME is gone it fails cleanly (Python would abort the host); if its executable or a
+ *     folder of its module path is gone (a deleted venv), it warns, once, which Python and which
+ *     module path it runs with instead;
  *  2. loads pythonfmu's binary and forwards every fmi2 function to it;
  *  3. registers an exit handler that calls pythonfmu's finalizePythonInterpreter() before
  *     the C++ static destructors run: pythonfmu releases its interpreter helper (a static
@@ -42,6 +45,7 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/stat.h>
 
 #include "fmi2Functions.h"
 
@@ -97,7 +101,7 @@ static int g_own_python;               /* 1: this loader loaded libpython (the h
 static char g_folder[PATH_MAX];        /* binaries/linux64 of this FMU */
 static char g_stem[256];               /* <modelIdentifier> */
 static char g_record_path[PATH_MAX + 64]; /* resources/maglev_python.txt */
-static char g_libpython[PATH_MAX], g_home[PATH_MAX], g_version[64];
+static char g_libpython[PATH_MAX], g_home[PATH_MAX], g_version[64], g_executable[PATH_MAX];
 static char *g_pythonpath;             /* from the record, ':'-separated */
 
 /* One instance: pythonfmu's component and what the loader keeps for it. */
@@ -151,19 +155,34 @@ static void forward_log(fmi2ComponentEnvironment env, fmi2String name, fmi2Statu
     log_to(inst->host_logger, inst->host_env, name, status, category, message);
 }
 
+static void loader_log(const fmi2CallbackFunctions *cb, const char *name, fmi2Status status, const char *fmt, va_list args)
+{
+    char text[8192];
+    vsnprintf(text, sizeof text, fmt, args);
+    if (cb && cb->logger)
+        log_to(cb->logger, cb->componentEnvironment, name, status, LOADER, text);
+    else
+        fprintf(stderr, "%s: %s\n", LOADER, text);
+}
+
 static void loader_error(const fmi2CallbackFunctions *cb, const char *name, const char *fmt, ...)
     __attribute__((format(printf, 3, 4)));
 static void loader_error(const fmi2CallbackFunctions *cb, const char *name, const char *fmt, ...)
 {
-    char text[4096];
     va_list args;
     va_start(args, fmt);
-    vsnprintf(text, sizeof text, fmt, args);
+    loader_log(cb, name, fmi2Fatal, fmt, args);
     va_end(args);
-    if (cb && cb->logger)
-        log_to(cb->logger, cb->componentEnvironment, name, fmi2Fatal, LOADER, text);
-    else
-        fprintf(stderr, "%s: %s\n", LOADER, text);
+}
+
+static void loader_warning(const fmi2CallbackFunctions *cb, const char *name, const char *fmt, ...)
+    __attribute__((format(printf, 3, 4)));
+static void loader_warning(const fmi2CallbackFunctions *cb, const char *name, const char *fmt, ...)
+{
+    va_list args;
+    va_start(args, fmt);
+    loader_log(cb, name, fmi2Warning, fmt, args);
+    va_end(args);
 }
 
 /* --- finding ourselves, the record and pythonfmu's binary ----------------------------------- */
@@ -207,6 +226,7 @@ static void read_record(void)
         if (!strcmp(line, "libpython")) snprintf(g_libpython, sizeof g_libpython, "%s", value);
         else if (!strcmp(line, "home")) snprintf(g_home, sizeof g_home, "%s", value);
         else if (!strcmp(line, "version")) snprintf(g_version, sizeof g_version, "%s", value);
+        else if (!strcmp(line, "executable")) snprintf(g_executable, sizeof g_executable, "%s", value);
         else if (!strcmp(line, "path")) {
             free(g_pythonpath);
             g_pythonpath = strdup(value);
@@ -214,6 +234,59 @@ static void read_record(void)
     }
     free(line);
     fclose(f);
+}
+
+/* --- is the recorded Python still there? ----------------------------------------------------- */
+static int exists(const char *path)
+{
+    struct stat st;
+    return path && path[0] && stat(path, &st) == 0;
+}
+
+/* Append the entries of the ':'-separated list that exist (want_present 1) or are gone (0) to
+ * out, separated by sep. */
+static void pick_entries(const char *list, int want_present, char *out, size_t cap, const char *sep)
+{
+    if (!list) return;
+    char *copy = strdup(list);
+    if (!copy) return;
+    char *save = NULL;
+    for (char *entry = strtok_r(copy, ":", &save); entry; entry = strtok_r(NULL, ":", &save)) {
+        if (exists(entry) != want_present) continue;
+        size_t used = strlen(out);
+        snprintf(out + used, cap - used, "%s%s", used ? sep : "", entry);
+    }
+    free(copy);
+}
+
+/* Before the loader starts the recorded Python (the host has none). Its PYTHONHOME gone: an
+ * error (Python would abort the host process at start). Its executable or a folder of its module
+ * path gone (a deleted or moved venv): a warning, once, saying which Python runs instead, since
+ * the interpreter then takes numpy, scipy and numba from whatever site-packages it finds. */
+static int check_recorded_python(const fmi2CallbackFunctions *cb, const char *name)
+{
+    char gone[8192] = "";
+    pick_entries(g_home, 0, gone, sizeof gone, ", ");
+    if (gone[0]) {
+        loader_error(cb, name,
+                     "the Python this FMU was built with is gone: its PYTHONHOME %s does not exist (%s); "
+                     "rebuild the FMU (maglev build) with a Python that exists, or run it in a Python host",
+                     gone, g_record_path);
+        return -1;
+    }
+    if (g_executable[0] && !exists(g_executable)) snprintf(gone, sizeof gone, "%s", g_executable);
+    pick_entries(g_pythonpath, 0, gone, sizeof gone, ", ");
+    if (gone[0]) {
+        char left[8192] = "";
+        pick_entries(g_pythonpath, 1, left, sizeof left, ":");
+        loader_warning(cb, name,
+                       "the Python this FMU was built with is gone in part (missing: %s); it runs in Python %s "
+                       "(%s, PYTHONHOME=%s) with what is left of its module path (%s) and that Python's own "
+                       "site-packages, so numpy, scipy and numba come from there if at all; rebuild the FMU "
+                       "(maglev build) to record a Python that exists",
+                       gone, g_version, g_libpython, g_home, left[0] ? left : "nothing");
+    }
+    return 0;
 }
 
 static void at_exit(void);
@@ -244,6 +317,7 @@ static int load(const fmi2CallbackFunctions *cb, const char *name)
                          g_record_path);
             return -1;
         }
+        if (check_recorded_python(cb, name) != 0) return -1;
         if (!dlopen(g_libpython, RTLD_NOW | RTLD_GLOBAL)) {
             loader_error(cb, name, "cannot load the Python the FMU was built with (%s %s): %s", g_version, g_libpython,
                          dlerror());

@@ -74,7 +74,7 @@ ZERO_RATES = {"gap_rate": np.zeros(N_CIR), "force_rate": np.zeros(N_MAG), "acc_r
 class MaglevVehicle(support.MaglevSlave):
     """EMS maglev vehicle: 16 magnet forces out, guideway surface and voltages in."""
 
-    description = "10-DOF EMS maglev vehicle with 16 electromagnets in 8 circuits (MODEL.md)"
+    description = "10-DOF EMS maglev vehicle with 16 electromagnets in 8 circuits (docs/equations.md)"
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(**kwargs)

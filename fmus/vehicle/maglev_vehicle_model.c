@@ -16,7 +16,7 @@
 
 #include "maglev_fmu_support.h" /* fmu_repr_float, fmu_repr_str */
 
-/* --- derived electromagnetic constants (MODEL.md) ------------------------------------------------ */
+/* --- derived electromagnetic constants (docs/equations.md) --------------------------------------- */
 /* F_m0 = (m_c + 4 m_b) g / 16: each magnet carries 1/16 of the weight [N] */
 double vehicle_static_magnet_force_n(const VehicleParams *p)
 {
@@ -529,7 +529,7 @@ static void stage_rates(const Vehicle *v, const double y[STATE_SIZE], const Vehi
 }
 
 /* advance_kernel: n_substeps classical RK4 steps of h = dt / n_substeps, the voltages and the
- * surface following voltage + voltage_rate tau and w + wdot tau (MODEL.md: a magnet travels
+ * surface following voltage + voltage_rate tau and w + wdot tau (docs/equations.md: a magnet travels
  * ~8 cm per 1 ms step at 300 km/h, so the surface must move inside a step) */
 void vehicle_advance(const Vehicle *v, const double y_in[STATE_SIZE], const VehicleInputs *u, double dt, int n_substeps,
                      double y_out[STATE_SIZE])

@@ -11,7 +11,7 @@
  * Nothing here knows about FMI (the messages only borrow the layer's fmu_repr_float and
  * fmu_repr_str); fmus/vehicle/maglev_vehicle_fmu.c is the FMU around it.
  *
- * Conventions (MODEL.md): SI units, vertical displacements positive downward, deviations
+ * Conventions (docs/equations.md): SI units, vertical displacements positive downward, deviations
  * about static equilibrium, pitch such that a body point at offset d ahead of the body centre
  * moves by z - d theta. Generalised coordinates q (10): [z_c, theta_c, z_b1..z_b4,
  * theta_b1..theta_b4]; state y (28): [q (10), qdot (10), di (8)]. Bogie 1 is the rearmost;
@@ -34,7 +34,7 @@
 #define N_SPRINGS (2 * N_BOGIES)
 #define STATE_SIZE (2 * N_DOF + N_CIRCUITS) /* 28 */
 
-/* VehicleParams (Table 3 of the paper, geometry from MODEL.md), SI units. The defaults live in
+/* VehicleParams (Table 3 of the paper, geometry of docs/equations.md), SI units. The defaults live in
  * the FMU's modelDescription.xml (start values), not here. */
 typedef struct {
     double car_mass_kg;

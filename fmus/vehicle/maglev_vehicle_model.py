@@ -4,7 +4,7 @@ This module is the single source of truth for the vehicle. The vehicle FMU and t
 monolithic reference both call it; nothing here knows about FMI or about the guideway.
 It only needs numpy, so it can be shipped inside the FMU's resources.
 
-Conventions (``MODEL.md``): SI units, vertical displacements positive **downward**,
+Conventions (docs/equations.md): SI units, vertical displacements positive **downward**,
 deviation coordinates about static equilibrium, pitch such that a body point at offset
 ``d`` ahead of the body centre moves by ``z - d*theta``.
 
@@ -44,7 +44,7 @@ EM_MODELS = ("linear", "nonlinear")
 
 @dataclass(frozen=True)
 class VehicleParams:
-    """Vehicle parameters (Table 3 of the paper, geometry from MODEL.md). SI units."""
+    """Vehicle parameters (Table 3 of the paper, geometry of docs/equations.md). SI units."""
 
     car_mass_kg: float = 19000.0
     car_pitch_inertia_kgm2: float = 1_419_000.0
@@ -68,7 +68,7 @@ class VehicleParams:
         if problems:
             raise ValueError("; ".join(problems))
 
-    # --- derived electromagnetic constants (MODEL.md) ---------------------------------
+    # --- derived electromagnetic constants (docs/equations.md) ------------------------
     @property
     def static_magnet_force_n(self) -> float:
         """F_m0 = (m_c + 4 m_b) g / 16: each magnet carries 1/16 of the weight [N]."""
@@ -543,7 +543,7 @@ def contact_magnets(magnet_gap: np.ndarray, p: VehicleParams) -> np.ndarray:
 class VehicleInputs:
     """Inputs held over one communication step, with rates to extrapolate the surface.
 
-    MODEL.md: a magnet travels ~8 cm per 1 ms step at 300 km/h, so the surface it sees
+    docs/equations.md: a magnet travels ~8 cm per 1 ms step at 300 km/h, so the surface it sees
     must be advanced inside a step with its exchanged rate (``w + wdot*tau``).
     """
 

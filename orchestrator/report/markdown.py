@@ -83,7 +83,8 @@ def comparison_paragraph(findings: list[Finding], engine: str = "monolithic") ->
     by = {v: [f for f in findings if f.verdict == v] for v in VERDICTS}
     words = [
         "The measured KIMM roughness, the exact UTM-01 estimator matrix and the vehicle geometry are not in the paper "
-        "(MODEL.md fixes stand-ins), so the comparison is of trends. `maglev report` checks each of the paper's "
+        "([docs/equations.md](docs/equations.md) says which stand-ins we chose), so the comparison is of trends. "
+        "`maglev report` checks each of the paper's "
         f"{len(findings)} findings of Sections 3 and 4 against the sweeps (with the `{engine}` engine) and writes it "
         'down point by point, with the numbers, in `report.md` (section "The paper\'s findings, point by point"; '
         "[docs/studies.md](docs/studies.md) shows the figures). "
@@ -117,7 +118,7 @@ def comparison_paragraph(findings: list[Finding], engine: str = "monolithic") ->
     if start:
         words.append(
             f"{len(start)} of them need the irregularity to start with no or a short fade-in, as the paper's measured "
-            "profile does (ours fades in over 10 m by default, MODEL.md): " + "; ".join(f.topic for f in start) + "."
+            "profile does (ours fades in over 10 m by default, docs/equations.md): " + "; ".join(f.topic for f in start) + "."
         )
     return textwrap.fill("".join(words).strip(), width=95, break_long_words=False, break_on_hyphens=False) + "\n"
 

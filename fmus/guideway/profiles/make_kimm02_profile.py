@@ -1,7 +1,7 @@
 """Generate the synthetic stand-in for the KIMM02 ("normal") guideway profile.
 
 The measured KIMM profiles of the paper are not available. This script draws one
-realisation of a published guideway PSD (MODEL.md) as a sum of cosines with random phases
+realisation of a published guideway PSD (docs/equations.md) as a sum of cosines with random phases
 (fixed seed, so the file is reproducible), samples it every 1.25 m and maps it affinely so
 that its extremes are exactly -3.704 mm and +4.124 mm, the range the paper gives for KIMM02.
 
