@@ -58,7 +58,7 @@ CHANNELS = HERE / "maglev_fmu_channels.py"  # shipped in the controller FMUs as 
 # the project modules an FMU ships under names of its own: module -> suffix of the FMU's name
 SHARED_SUFFIX = {"maglev_fmu_support": "_fmu_support", "maglev_fmu_channels": "_fmu_channels"}
 LOADER = HERE / "loader" / "maglev_fmu_loader.c"  # the linux64 binary of every FMU (docs/python_fmus_in_hosts.md)
-LOADER_HEADERS = HERE / "loader" / "fmi2"
+LOADER_HEADERS = HERE / "native" / "fmi2"  # the FMI 2.0 headers, shared with the native FMUs
 PYTHON_RECORD = "maglev_python.txt"  # in resources/: the Python the FMU was built with, read by the loader
 # the import lines of the shared modules that stage_source rewrites (indented ones too)
 _SUPPORT_IMPORT = re.compile(r"^(\s*import |\s*from )fmus\.(maglev_fmu_support|maglev_fmu_channels)(?= as | import )", re.M)
