@@ -18,6 +18,7 @@ import os
 import shlex
 import shutil
 import subprocess
+import sys
 import time
 import zipfile
 from collections.abc import Callable
@@ -514,6 +515,65 @@ def test_c_master_under_valgrind_has_no_invalid_access_and_no_leak(fig7_host: Ho
     print(f"valgrind ({proc.wall_time_s:.1f} s):", "; ".join(summary))
     assert "ERROR SUMMARY: 0 errors" in proc.stderr, proc.stderr[-8000:]
     assert len(_read_record(tmp_path / "out.csv")["time"]) == 201
+
+
+# A preloaded library that counts the calls of libm's sin, cos and sincos (two for sincos) made
+# through the dynamic linker, and prints the count when the process ends.
+TRIG_COUNTER_C = r"""
+#define _GNU_SOURCE
+#include <dlfcn.h>
+#include <stdio.h>
+static unsigned long calls;
+static void *libm(const char *name) { /* the FMUs' libm is not in the global scope (RTLD_LOCAL) */
+    static void *handle;
+    if (!handle) handle = dlopen("libm.so.6", RTLD_NOW | RTLD_LOCAL);
+    return handle ? dlsym(handle, name) : NULL;
+}
+double sin(double x) {
+    static double (*f)(double);
+    if (!f) f = (double (*)(double))libm("sin");
+    calls++;
+    return f(x);
+}
+double cos(double x) {
+    static double (*f)(double);
+    if (!f) f = (double (*)(double))libm("cos");
+    calls++;
+    return f(x);
+}
+void sincos(double x, double *s, double *c) {
+    static void (*f)(double, double *, double *);
+    if (!f) f = (void (*)(double, double *, double *))libm("sincos");
+    calls += 2;
+    f(x, s, c);
+}
+__attribute__((destructor)) static void report(void) { fprintf(stderr, "sines and cosines: %lu\n", calls); }
+"""
+
+
+def test_guideway_takes_one_sine_and_cosine_per_point_and_geometry_under_a_generic_master(
+    fig7_host: HostSystem, c_master: Path, tmp_path: Path
+) -> None:
+    """The guideway's cost per macro step of a generic Jacobi master (the C master: times k h,
+    secant rate outputs): the sines and cosines of the mode shapes, its hot spot. Per macro step
+    the guideway needs one new step geometry (the doStep's was the last lookahead's first step)
+    and one new output geometry; each takes one sine and cosine per point (the higher modes by
+    angle addition; the loads' stage times by angle addition from the step's start, plus one per
+    stage time): 2 (16 + 2 + 24) = 84. A little more for points past a support within a step and
+    in the fade-in of the irregularity. A cache that missed the master's k h (the FMU's t + h
+    differs in the last bit) or a sine per mode and stage gives ~780."""
+    if sys.platform != "linux" or shutil.which("cc") is None:
+        pytest.skip("needs cc and the GNU dynamic linker (LD_PRELOAD)")
+    counter = tmp_path / "count_trig.so"
+    (tmp_path / "count_trig.c").write_text(TRIG_COUNTER_C)
+    subprocess.run(["cc", "-O2", "-shared", "-fPIC", str(tmp_path / "count_trig.c"), "-o", str(counter), "-ldl"], check=True)
+    steps = 3000  # 250 m: ten spans crossed, the fade-in passed
+    proc = _run_master([str(c_master)], _host_config(fig7_host, RECORD, steps=steps), tmp_path, env={"LD_PRELOAD": str(counter)})
+    counts = [int(line.rsplit(" ", 1)[1]) for line in proc.stderr.splitlines() if line.startswith("sines and cosines: ")]
+    assert len(counts) == 1, proc.stderr[-3000:]
+    per_step = counts[0] / steps
+    print(f"sines and cosines per macro step: {per_step:.1f}")
+    assert 2 * 16 <= per_step <= 1.1 * 2 * (16 + 2 + 24), per_step
 
 
 SANITIZER_ENV = {

@@ -10,10 +10,13 @@
  *
  * The Python FMU's GeometryCache (the time-only geometry of a block of upcoming steps, computed
  * at once with numpy, looked up within 1e-12 s of a block time) is only a speed-up. Here a
- * geometry is computed when first used and kept in a few slots keyed by its exact times: the
+ * geometry is computed when first used and kept in a few slots keyed by its times: the
  * lookahead's first step is the next doStep, its second the next lookahead's first, and their
- * end points are the next outputs'. A kept geometry is the one a new computation would give,
- * bit for bit, so no result depends on which calls came before.
+ * end points are the next outputs'. A slot matches a time within TIME_TOL_S, as the Python's
+ * cache does: a master's k h and the FMU's t + h differ in the last bit, and an exact match
+ * missed a third of the lookups. A kept geometry differs from a new computation at the asked
+ * time by that rounding of the points' positions only (V * 1e-12 s at most), so no result
+ * depends on which calls came before beyond roundings.
  */
 #include <math.h>
 #include <stdio.h>
@@ -28,6 +31,7 @@
 #define N_SURFACE (N_LOADS + N_POINTS)
 #define KIMM02_FILE "profiles/kimm02_synthetic.csv" /* the shipped synthetic KIMM stand-in, in resources/ */
 #define GEOMETRY_SLOTS 3 /* the geometries of now, one step and two steps ahead */
+#define TIME_TOL_S 1e-12 /* [s] a kept geometry's time this close is the time asked (GeometryCache's TIME_TOL_S) */
 
 /* Everything derived from the parameters once per initialisation (GuidewaySetup). */
 typedef struct {
@@ -97,6 +101,7 @@ static void release_setup(Model *m) {
     guideway_work_release(&m->work);
     for (int i = 0; i < GEOMETRY_SLOTS; i++) m->steps[i].valid = m->points[i].valid = 0; /* the buffers stay */
     m->have_setup = 0;
+    drop_outputs(m); /* they came from this setup (model_update_outputs trusts valid outputs) */
 }
 
 /* build_params: GuidewayParams from the FMI parameters; -1 after adding the problems. */
@@ -302,7 +307,8 @@ static const StepGeometry *step_geometry_at(const Instance *inst, Model *m, doub
     const int n = fmu_substeps(h, s->max_substep_s);
     for (int i = 0; i < GEOMETRY_SLOTS; i++) {
         const StepSlot *slot = &m->steps[i];
-        if (slot->valid && slot->t == t && slot->t0 == inst->t0 && slot->h == h && slot->n == n) return &slot->g;
+        if (slot->valid && fabs(slot->t - t) <= TIME_TOL_S && slot->t0 == inst->t0 && slot->h == h && slot->n == n)
+            return &slot->g;
     }
     StepSlot *slot = &m->steps[m->next_step];
     m->next_step = (m->next_step + 1) % GEOMETRY_SLOTS;
@@ -324,7 +330,7 @@ static const PointGeometry *point_geometry_at(const Instance *inst, Model *m, do
     const GuidewaySetup *s = &m->setup;
     for (int i = 0; i < GEOMETRY_SLOTS; i++) {
         const PointSlot *slot = &m->points[i];
-        if (slot->valid && slot->t == t && slot->t0 == inst->t0) return &slot->g;
+        if (slot->valid && fabs(slot->t - t) <= TIME_TOL_S && slot->t0 == inst->t0) return &slot->g;
     }
     PointSlot *slot = &m->points[m->next_point];
     m->next_point = (m->next_point + 1) % GEOMETRY_SLOTS;
@@ -510,6 +516,10 @@ void model_inputs_changed(Instance *inst, void *model, int signal) {
 
 fmi2Status model_update_outputs(Instance *inst, void *model, int with_rates) {
     Model *m = model;
+    /* outputs still valid (a master reads one value per call): nothing to check or compute;
+     * out_valid implies a setup, as every change of parameters or state drops the outputs */
+    const int have_outputs = m->out_valid && m->out_t == inst->t && m->out_t0 == inst->t0;
+    if (have_outputs && (!with_rates || (m->rates_valid && m->out_h == inst->step_hint))) return fmi2OK;
     if (setup(inst, m)) {
         log_problems(inst, m);
         return fmi2Error;

@@ -1,10 +1,11 @@
 /* Equations of the guideway: the C twin of fmus/guideway/maglev_guideway_model.py.
  *
  * The functions carry the names of the Python functions they mirror and do the same operations
- * in the same order where the Python writes them out element-wise (the derived values, the mode
- * shapes, the RK4 stages, the spline pieces, the fade-in), so those agree bit for bit. The sums
- * over points and modes (numpy's matrix products through BLAS in the Python) are plain loops
- * here, so the modal loads and the girder deflections agree to rounding (~1e-16 relative).
+ * in the same order where the Python writes them out element-wise (the derived values, the RK4
+ * stages, the spline pieces, the fade-in), so those agree bit for bit. The sums over points and
+ * modes (numpy's matrix products through BLAS in the Python) are plain loops here, and the mode
+ * shapes of the higher modes come from the first's by angle addition (point_shapes), so the
+ * modal loads and the girder deflections agree to rounding (~1e-15 relative).
  *
  * The spline is scipy's CubicSpline(bc_type="natural") computed here from the samples: the
  * same tridiagonal system for the slopes at the samples, solved as LAPACK's dgtsv solves it
@@ -136,30 +137,56 @@ int active_spans(int lo, int width, const GuidewayParams *p, int *spans) {
     return n;
 }
 
-int point_shapes(double x, double ahead_m, int lo, int width, const GuidewayParams *p, double *phi, double *dphi) {
-    const int N = p->modes_active;
-    const double span_f = floor((x + ahead_m) / p->span_length_m);
-    if (!(span_f >= 0 && span_f < (double)p->n_spans)) { /* (A * 0) sin(...): zero shapes off the girders */
-        for (int n = 0; n < N; n++) phi[n] = 0.0;
-        if (dphi)
-            for (int n = 0; n < N; n++) dphi[n] = 0.0;
-        return -1;
-    }
+/* The span holding x [m] (a point less than ahead_m before a support: the span beyond it) as a
+ * double, and x's coordinate along it [m]; 0, or -1 off the girders. */
+static int locate_point(double x, double ahead_m, const GuidewayParams *p, double *span_f, double *local) {
+    *span_f = floor((x + ahead_m) / p->span_length_m);
+    if (!(*span_f >= 0 && *span_f < (double)p->n_spans)) return -1;
+    *local = x - *span_f * p->span_length_m;
+    return 0;
+}
+
+/* The window column of span span_f: clip(span - lo, 0, width - 1). */
+static int window_column(double span_f, int lo, int width) {
     double col = span_f - (double)lo;
     if (col > width - 1) col = width - 1;
     if (col < 0) col = 0;
-    const double local = x - span_f * p->span_length_m;
-    const double amp = p->shape_amplitude * 1.0;
-    if (!dphi) { /* the loads need no slopes: no cosines */
-        for (int n = 0; n < N; n++) phi[n] = amp * sin(local * p->wavenumbers[n]);
-        return (int)col;
-    }
-    for (int n = 0; n < N; n++) {
-        const double arg = local * p->wavenumbers[n];
-        phi[n] = amp * sin(arg);
-        dphi[n] = amp * p->wavenumbers[n] * cos(arg);
-    }
     return (int)col;
+}
+
+/* phi_n = A sin(n a) (and, if dphi is not NULL, dphi_n = A k_n cos(n a)) of the modes n = 1..N
+ * from sin a, cos a of the first mode's angle a = pi x_local / L, by the angle addition
+ * sin((n+1) a) = sin(n a) cos a + cos(n a) sin a (and the same for cos): one sine and cosine
+ * per point instead of one per mode, the hot spot of a step. The shapes differ from the
+ * Python's sin(n pi x / L) by roundings only (a few ulp for the handful of modes a guideway
+ * has), far inside the twins' 1e-9 of peak. */
+static void mode_shapes(double sin_a, double cos_a, const GuidewayParams *p, double *phi, double *dphi) {
+    const double amp = p->shape_amplitude * 1.0;
+    double sin_na = sin_a, cos_na = cos_a;
+    for (int n = 0; n < p->modes_active; n++) {
+        phi[n] = amp * sin_na;
+        if (dphi) dphi[n] = amp * p->wavenumbers[n] * cos_na;
+        const double sin_next = sin_na * cos_a + cos_na * sin_a;
+        cos_na = cos_na * cos_a - sin_na * sin_a;
+        sin_na = sin_next;
+    }
+}
+
+static void zero_shapes(int N, double *phi, double *dphi) { /* (A * 0) sin(...): off the girders */
+    for (int n = 0; n < N; n++) phi[n] = 0.0;
+    if (dphi)
+        for (int n = 0; n < N; n++) dphi[n] = 0.0;
+}
+
+int point_shapes(double x, double ahead_m, int lo, int width, const GuidewayParams *p, double *phi, double *dphi) {
+    double span_f, local;
+    if (locate_point(x, ahead_m, p, &span_f, &local)) {
+        zero_shapes(p->modes_active, phi, dphi);
+        return -1;
+    }
+    const double a = local * p->wavenumbers[0];
+    mode_shapes(sin(a), cos(a), p, phi, dphi);
+    return window_column(span_f, lo, width);
 }
 
 /* A buffer of `count` elements of `size` bytes: buf itself if its capacity *cap suffices, else
@@ -185,6 +212,7 @@ void step_geometry_release(StepGeometry *g) {
     free(g->tau);
     free(g->col);
     free(g->phi);
+    free(g->turn);
     memset(g, 0, sizeof *g);
 }
 
@@ -196,6 +224,7 @@ int step_geometry(const double *x0, int n_points, double speed_m_s, double dt, c
     RESERVE(g->tau, g->cap_tau, stages);
     RESERVE(g->col, g->cap_col, stage_points);
     RESERVE(g->phi, g->cap_shapes, stage_points * (size_t)N);
+    RESERVE(g->turn, g->cap_turn, 2 * stages);
     g->n_points = n_points;
     g->n_substeps = n_substeps;
     g->modes = N;
@@ -217,10 +246,44 @@ int step_geometry(const double *x0, int n_points, double speed_m_s, double dt, c
         for (int s = 0; s < 3; s++) {
             const int stage = 3 * n + s;
             const double tau = g->tau[stage] = (double)n * h + offsets[s];
-            for (int k = 0; k < n_points; k++) {
-                const size_t at = (size_t)stage * (size_t)n_points + (size_t)k;
-                g->col[at] = point_shapes(x0[k] + speed_m_s * tau, 0.0, g->lo, g->width, p, g->phi + at * (size_t)N, NULL);
+            const double turn = (N ? p->wavenumbers[0] : 0.0) * (speed_m_s * tau);
+            g->turn[2 * stage] = stage ? sin(turn) : 0.0;
+            g->turn[2 * stage + 1] = stage ? cos(turn) : 1.0;
+        }
+    }
+    /* A point keeps its span over most steps: its first mode's angle at a stage time is then
+     * its angle at the step's start plus pi V tau / L, the same for every point, so one sine and
+     * cosine per point and one per stage time replace one per point and stage (angle addition:
+     * roundings only). A point at another span then (past a support, off the girders) is
+     * located anew. */
+    const double k1 = N ? p->wavenumbers[0] : 0.0;
+    for (int k = 0; k < n_points; k++) {
+        double span0, local0, sin0 = 0.0, cos0 = 1.0;
+        const int on0 = locate_point(x0[k], 0.0, p, &span0, &local0) == 0;
+        if (on0) {
+            sin0 = sin(k1 * local0);
+            cos0 = cos(k1 * local0);
+        }
+        for (int stage = 0; stage < (int)stages; stage++) {
+            const double tau = g->tau[stage];
+            const size_t at = (size_t)stage * (size_t)n_points + (size_t)k;
+            double *phi = g->phi + at * (size_t)N, span_f, local;
+            if (locate_point(x0[k] + speed_m_s * tau, 0.0, p, &span_f, &local)) {
+                zero_shapes(N, phi, NULL);
+                g->col[at] = -1;
+                continue;
             }
+            double sin_a, cos_a;
+            if (on0 && span_f == span0) {
+                const double sin_d = g->turn[2 * stage], cos_d = g->turn[2 * stage + 1];
+                sin_a = sin0 * cos_d + cos0 * sin_d;
+                cos_a = cos0 * cos_d - sin0 * sin_d;
+            } else {
+                sin_a = sin(k1 * local);
+                cos_a = cos(k1 * local);
+            }
+            mode_shapes(sin_a, cos_a, p, phi, NULL);
+            g->col[at] = window_column(span_f, g->lo, g->width);
         }
     }
     return 0;

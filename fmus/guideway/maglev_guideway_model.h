@@ -123,7 +123,8 @@ typedef struct {
     double *tau;     /* (n_substeps, 3) stage times 0, h/2, h of every sub-step from the step's start [s] */
     int *col;        /* (n_substeps, 3, n_points) window column of each point, -1 off the girders */
     double *phi;     /* (n_substeps, 3, n_points, modes) its mode shapes */
-    size_t cap_spans, cap_tau, cap_col, cap_shapes; /* buffer capacities [elements] */
+    double *turn;    /* (n_substeps, 3, 2) scratch: sin, cos of the first mode's angle travelled by tau */
+    size_t cap_spans, cap_tau, cap_col, cap_shapes, cap_turn; /* buffer capacities [elements] */
 } StepGeometry;
 /* step_geometry: the geometry of a step of dt [s] in n_substeps RK4 sub-steps of points that
  * start at x0 [m] (n_points) and travel at speed_m_s. 0, or -1 (memory). */

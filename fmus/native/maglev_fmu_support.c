@@ -305,6 +305,7 @@ int fmu_add_signal(Instance *inst, const char *value, const char *rate, const ch
     s->rate2 = rate2 ? &inst->real[s->rate2_vr] : NULL;
     s->times = calloc((size_t)n, sizeof(double));
     if (!s->times) return -1;
+    s->current_t = NAN;
     for (int i = 0; i < n; i++) {
         s->times[i] = inst->t;
         d->slot[s->value_vr + i] = (SignalSlot){(signed char)inst->n_signals, ROLE_VALUE, i};
@@ -365,6 +366,7 @@ static void rebase(Instance *inst, int signal) {
         s->value[i] = buf[i];
         s->times[i] = inst->t;
     }
+    s->current_t = inst->t;
     if (buf != now) free(buf);
 }
 
@@ -381,7 +383,10 @@ static int store_input(Instance *inst, fmi2ValueReference vr, double value) {
     }
     Signal *s = &inst->signals[(int)slot.signal];
     if (slot.role == ROLE_RATE) { /* a rate: keep the line so far, then the new slope */
-        if (!fmu_signal_is_current(inst, slot.signal)) rebase(inst, slot.signal);
+        if (!(s->current_t == inst->t)) { /* the scan once per time, not once per rate set */
+            if (!fmu_signal_is_current(inst, slot.signal)) rebase(inst, slot.signal);
+            s->current_t = inst->t; /* store_input below keeps it: it sets times to inst->t only */
+        }
         if (same_bits(inst->real[vr], value)) return 0;
         inst->real[vr] = value;
         return 1;
@@ -693,8 +698,10 @@ fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean toleranceDefined, fm
     (void)stopTime;
     Instance *inst = (Instance *)c;
     inst->t0 = inst->t = startTime;
-    for (int k = 0; k < inst->n_signals; k++) /* inputs set before now count as set at the start */
+    for (int k = 0; k < inst->n_signals; k++) { /* inputs set before now count as set at the start */
         for (int i = 0; i < inst->signals[k].n; i++) inst->signals[k].times[i] = startTime;
+        inst->signals[k].current_t = NAN;
+    }
     model_inputs_changed(inst, inst->model, -1);
     return fmi2OK;
 }
@@ -1030,8 +1037,10 @@ static fmi2Status restore_snapshot(Instance *inst, const Snapshot *s) {
     for (size_t i = 0; i < inst->n_refs; i++)
         if (s->string[i] && !set_string(inst, (fmi2ValueReference)i, s->string[i])) return fmi2Error;
     size_t k = 0;
-    for (int g = 0; g < inst->n_signals; g++)
+    for (int g = 0; g < inst->n_signals; g++) {
         for (int i = 0; i < inst->signals[g].n; i++) inst->signals[g].times[i] = s->signal_times[k++];
+        inst->signals[g].current_t = NAN;
+    }
     if (parameters) model_parameters_changed(inst, inst->model);
     return model_state_restore(inst, inst->model, s->model, s->n_model);
 }

@@ -42,6 +42,10 @@ typedef struct {
     double *rate;       /* their rates [unit/s] */
     double *rate2;      /* the rates over the step after the next, or NULL */
     double *times;      /* (n,) the time each element was set [s] (owned by the instance) */
+    /* [s] a time at which every element's time is known to be it (NAN: not known): setting a
+     * rate then needs no scan of the n times (masters set one value per call); set by the
+     * layer where it writes times, NAN where it writes other times than inst->t */
+    double current_t;
     fmi2ValueReference value_vr, rate_vr, rate2_vr; /* first value reference of each array */
     int n;
 } Signal;
