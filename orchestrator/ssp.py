@@ -9,7 +9,10 @@ values, rates and the guideway's previews as plain connections), the scenario's 
 values inline as ``ParameterBindings`` (``ssv:ParameterSet``), unit definitions and a
 ``DefaultExperiment``. The FMUs go into ``resources/``, each with the scenario's parameter
 values as its own defaults (:func:`with_start_values`), so a host that applies none or only
-some of the bindings (fmpy's SSP master, ecos) runs the same system.
+some of the bindings (fmpy's SSP master, ecos) runs the same system. Our FMUs read those
+defaults; another tool's FMU, often compiled with its defaults, may not: the export then
+instantiates it, reads the values it runs and warns (:class:`IgnoredStartValues`), naming the
+hosts that apply the bindings and those that do not.
 
 Other masters read the outputs right after ``doStep``, before the new inputs arrive (fmpy's
 ``simulate_ssp`` and libcosim's fixed-step algorithm do). Our FMUs evaluate their outputs
@@ -21,6 +24,7 @@ other tools against (docs/own_controller.md).
 
 from __future__ import annotations
 
+import warnings
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -224,15 +228,79 @@ def export_ssp(
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     partial = out.with_name(f".{out.name}.part")
+    notes = []
     with zipfile.ZipFile(partial, "w", zipfile.ZIP_DEFLATED) as zf:
         zf.writestr("SystemStructure.ssd", ssd)
         for unit, spec in system.units.items():
-            zf.writestr(sources[unit], with_start_values(Path(spec.path), spec.parameters, fmus[unit], (stop, step)))
+            fmu = with_start_values(Path(spec.path), spec.parameters, fmus[unit], (stop, step))
+            with zipfile.ZipFile(Path(spec.path)) as original:
+                theirs = not is_ours(original.namelist())
+            if theirs and spec.parameters:  # another tool's FMU: does it run its start values?
+                notes.append(start_value_warning(unit, fmu, spec.parameters, fmus[unit]))
+            zf.writestr(sources[unit], fmu)
     partial.replace(out)
+    for note in filter(None, notes):
+        warnings.warn(note, IgnoredStartValues, stacklevel=2)
     return out
 
 
 NATIVE_LAYER_SOURCE = "sources/maglev_fmu_support.c"  # in every native FMU of this project (fmus/native/build.py)
+
+
+def is_ours(names: list[str]) -> bool:
+    """True if the FMU whose archive holds the files ``names`` is one of this project's (native
+    or Python): those read ``resources/start_values.json`` when they are instantiated."""
+    return NATIVE_LAYER_SOURCE in names or any(n.endswith("_fmu_support.py") and n.startswith("resources/maglev_") for n in names)
+
+
+# --- which hosts run an FMU of the archive with the scenario's values ---------------------------
+HOSTS_WITH_BINDINGS = 'libcosim (CosimExecution.from_ssp_file) and ecos (init(parameter_set="scenario"))'
+HOSTS_WITHOUT_BINDINGS = "fmpy's simulate_ssp, cofmupy and the fmu-manipulation-toolbox container"
+
+
+class IgnoredStartValues(UserWarning):
+    """An FMU of the archive does not run with the start values of its modelDescription.xml."""
+
+
+def values_it_runs(fmu: bytes, names: list[str]) -> dict[str, Any]:
+    """The values the FMU (its bytes) runs the parameters ``names`` with when a host sets none
+    of them: it is instantiated and initialised here, and they are read back."""
+    import tempfile
+
+    from orchestrator.fmu_unit import FmuUnit
+    from orchestrator.system import UnitSpec
+
+    getters = {"Real": "getReal", "Integer": "getInteger", "Enumeration": "getInteger", "Boolean": "getBoolean"}
+    with tempfile.TemporaryDirectory(prefix="maglev-start-values-") as folder:
+        path = Path(folder) / "probe.fmu"
+        path.write_bytes(fmu)
+        unit = FmuUnit("probe", UnitSpec(path, {}))
+        try:
+            unit.start(0.0)
+            out = {}
+            for name in names:
+                v = unit.variables[name]
+                out[name] = unit.call(getters.get(v.type, "getString"), [v.valueReference])[0]
+            return out
+        finally:
+            unit.free()
+
+
+def start_value_warning(unit: str, fmu: bytes, values: dict[str, Any], described: _Described) -> str | None:
+    """What to tell the user when the FMU (the archive's bytes of ``unit``, with ``values`` as
+    start values) runs other values when no host sets them (None: it runs these)."""
+    running = values_it_runs(fmu, list(values))
+    ignored = {k: (v, running[k]) for k, v in values.items() if _typed(described.variables[k], v) != running[k]}
+    if not ignored:
+        return None
+    wanted = ", ".join(f"{k} = {v!r}" for k, (v, _) in ignored.items())
+    runs = ", ".join(f"{k} = {r!r}" for k, (_, r) in ignored.items())
+    return (
+        f"{unit} ({described.path.name}) does not read the start values of its modelDescription.xml: set nothing, it "
+        f"runs {runs}, not the scenario's {wanted}. In the archive {HOSTS_WITH_BINDINGS} apply its parameter bindings "
+        f"({wanted}); {HOSTS_WITHOUT_BINDINGS} apply none and run {runs} (give fmpy's simulate_ssp a parameter_set, "
+        "or build the FMU with these values as its defaults)"
+    )
 
 
 def with_start_values(
@@ -254,9 +322,7 @@ def with_start_values(
     buffer = io.BytesIO()
     with zipfile.ZipFile(fmu) as src, zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED) as dst:
         names = src.namelist()
-        ours = NATIVE_LAYER_SOURCE in names or any(
-            name.endswith("_fmu_support.py") and name.startswith("resources/maglev_") for name in names
-        )
+        ours = is_ours(names)
         for item in src.infolist():
             data = src.read(item.filename)
             if item.filename == "modelDescription.xml":

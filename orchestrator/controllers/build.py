@@ -12,6 +12,8 @@ the user's script, then :func:`fmus.build.finish_fmu` adds
   within a communication point; outputs it leaves out depend on every input), or, if it
   has no such method, every output on every input (the conservative declaration: the
   master then orders the exchange as if every input fed through);
+- ``canGetAndSetFMUstate="true"`` when the class implements ``_get_fmu_state`` and
+  ``_set_fmu_state`` (corrector passes, ``[cosim] iterations``, roll the FMU back with them);
 
 and validates the result with fmpy. The build runs in a subprocess: importing the user's
 script into this process would leave its module in ``sys.modules`` under the name the FMU
@@ -44,6 +46,16 @@ class BuiltController:
     notes: list[str] = field(default_factory=list)  # declared or assumed dependencies, units
 
 
+def require_script(script: str | os.PathLike) -> Path:
+    """``script`` as a Path, or a ScenarioError if it is not a Python file."""
+    script = Path(script)
+    if script.suffix != ".py" or not script.is_file():
+        raise ScenarioError(
+            f"controller script {str(script)!r}: no such Python file (a .py file with a pythonfmu Fmi2Slave class)"
+        )
+    return script
+
+
 def build_controller(
     script: str | os.PathLike, out_dir: str | os.PathLike | None = None, files: list | None = None
 ) -> BuiltController:
@@ -52,11 +64,7 @@ def build_controller(
     imports) in its resources; fmpy must validate it. A ScenarioError says what is wrong
     (no such script, no or several Fmi2Slave classes, an unknown unit or dependency, a
     validation problem)."""
-    script = Path(script)
-    if script.suffix != ".py" or not script.is_file():
-        raise ScenarioError(
-            f"controller script {str(script)!r}: no such Python file (a .py file with a pythonfmu Fmi2Slave class)"
-        )
+    script = require_script(script)
     out = Path(out_dir) if out_dir is not None else script.resolve().parent
     cmd = [sys.executable, "-m", "orchestrator.controllers.build", str(script.resolve()), "--out", str(out.resolve())]
     for extra in files or []:
@@ -118,6 +126,19 @@ def _class_interface(script: Path) -> tuple[type, dict[str, str], dict[str, list
     return cls, units, dependencies, notes
 
 
+def _declares_state(cls: type) -> bool:
+    """True if the class implements FMU state get and set itself (both, or neither: a ValueError).
+    pythonfmu's base class has a default of both, which saves the registered variables only,
+    not a controller's internal state (its filters): so only a class's own pair counts."""
+    from pythonfmu import Fmi2Slave
+
+    get, put = (getattr(cls, name) is not getattr(Fmi2Slave, name) for name in ("_get_fmu_state", "_set_fmu_state"))
+    if get != put:
+        has, lacks = ("_get_fmu_state", "_set_fmu_state") if get else ("_set_fmu_state", "_get_fmu_state")
+        raise ValueError(f"{cls.__name__} implements {has} but not {lacks}: a state rollback needs both")
+    return get
+
+
 def _build_here(script: Path, out_dir: Path, files: list[Path]) -> dict[str, Any]:
     """Build, finish and validate (in the subprocess); the JSON the parent reads."""
     from fmpy.validation import validate_fmu
@@ -129,8 +150,14 @@ def _build_here(script: Path, out_dir: Path, files: list[Path]) -> dict[str, Any
     if script.stem in ours:
         raise ValueError(f"the script's name {script.stem!r} is a module of our own FMUs; give it a name of its own")
     cls, units, dependencies, notes = _class_interface(script)
+    rollback = _declares_state(cls)
+    notes.append(
+        "FMU state: get and set (the class implements _get_fmu_state and _set_fmu_state): corrector passes can roll it back"
+        if rollback
+        else "FMU state: not declared (the class does not implement _get_fmu_state and _set_fmu_state): no corrector passes"
+    )
     out_dir.mkdir(parents=True, exist_ok=True)
-    path = FmuBuilder.build_FMU(script, dest=out_dir, project_files=files)
+    path = FmuBuilder.build_FMU(script, dest=out_dir, project_files=files, canGetAndSetFMUstate=rollback)
     finish_fmu(path, units, dependencies)
     problems = validate_fmu(str(path))
     if problems:

@@ -2,7 +2,8 @@
 
 The checks, in order (each a line of the verdict: pass, warn or fail):
 
-1. **FMU**: a readable FMI 2.0 co-simulation FMU.
+1. **FMU**: a readable FMI 2.0 co-simulation FMU with a binary this machine loads
+   (``binaries/<platform>/<modelIdentifier>.so``); whether it can get and set its state.
 2. **interface**: names, causality and types of the contract
    (:mod:`~orchestrator.controllers.contract`): ``acc[1..8]``, ``gap[1..8]`` inputs,
    ``voltage[1..8]`` outputs, Real; which optional rate ports it has.
@@ -22,7 +23,9 @@ The checks, in order (each a line of the verdict: pass, warn or fail):
 With parameters to set (``--parameter``), their names and types are checked after 3, and
 the FMU must initialise with them. Problems up to 4 are the ones the master refuses or runs
 wrongly (exit 2); a failed closed-loop test is a controller that does not levitate the
-vehicle (exit 3).
+vehicle (exit 3). Every other command that runs a controller FMU (run, compare, sweep,
+stability, scorecard, export-ssp) refuses it for the problems up to 4 with the same words
+(:func:`usable_problems`, exit 2).
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from orchestrator.controllers.contract import N_CHANNELS, PORTS, interface_problems
+from orchestrator.controllers.contract import N_CHANNELS, PORTS, binary_problem, interface_problems, state_problem
 from orchestrator.scenario import Scenario
 
 PASS, WARN, FAIL = "pass", "warn", "fail"
@@ -113,19 +116,21 @@ def check_controller(fmu: str | os.PathLike, parameters: dict[str, Any] | None =
     """Run every check on the controller FMU at ``fmu`` (with ``parameters`` set on it, as
     ``[cosim.controller_parameters]`` would) and return the report. Stops after the first
     check that makes the later ones meaningless (an unreadable FMU, a wrong interface)."""
-    from fmpy import read_model_description
-
     path = Path(fmu)
     report = CheckReport(path)
-    try:
-        md = read_model_description(str(path))
-    except Exception as exc:  # noqa: BLE001 - any unreadable FMU is the user's problem to see
-        report.add("FMU", FAIL, f"not a readable FMU: {exc}")
+    md, problems = file_problems(path)
+    if problems:
+        report.add("FMU", FAIL, problems[0], problems[1:])
         return report
-    kind = f"FMI {md.fmiVersion} {'co-simulation' if md.coSimulation else 'model exchange only'}"
-    report.add("FMU", PASS if md.fmiVersion == "2.0" and md.coSimulation else FAIL, f"{kind}, {md.modelName}, GUID {md.guid}")
-    if report.verdict == FAIL:
-        return report
+    from orchestrator.controllers.choice import fmu_sha256
+
+    rollback = "can" if md.coSimulation.canGetAndSetFMUstate else "cannot"
+    report.add(
+        "FMU",
+        PASS,
+        f"FMI 2.0 co-simulation, {md.modelName}, GUID {md.guid}, sha256 {fmu_sha256(path)[:16]}",
+        [f"{rollback} get and set its state (corrector passes, [cosim] iterations)"],
+    )
     interface = interface_problems(md)
     names = [p for p in interface.problems if "unit" not in p]
     units = [p for p in interface.problems if "unit" in p]
@@ -145,33 +150,78 @@ def check_controller(fmu: str | os.PathLike, parameters: dict[str, Any] | None =
     if report.verdict == FAIL:
         return report
     if parameters:
-        _check_parameters(report, path, parameters)
-        if report.verdict == FAIL:
+        from orchestrator.controllers.choice import describe, fmu_parameters
+
+        wrong = parameter_problems(path, parameters)
+        if wrong:
+            report.add("parameters", FAIL, f"its parameters: {describe(fmu_parameters(path))}", wrong)
             return report
-    _check_dependencies(report, path, md, interface.optional, parameters or {})
+        report.add("parameters", PASS, ", ".join(f"{k} = {v!r}" for k, v in parameters.items()))
+    report.items.append(dependency_check(path, md, interface.optional, parameters or {}))
     if report.exit_code == 2:
         return report
     _check_closed_loop(report, path, parameters or {})
     return report
 
 
-def _check_parameters(report: CheckReport, path: Path, parameters: dict[str, Any]) -> None:
-    """The parameters to set exist in the FMU, with the right types (as a scenario's
-    ``[cosim.controller_parameters]`` are checked)."""
-    from orchestrator.controllers.choice import _type_problem, describe, fmu_parameters
+# --- the contract: what every command checks before it runs an FMU --------------------------------
+def file_problems(path: Path) -> tuple[Any, list[str]]:
+    """``(model description, problems)`` of the FMU file: readable, FMI 2.0 co-simulation, with a
+    binary this machine loads (:func:`~orchestrator.controllers.contract.binary_problem`)."""
+    from orchestrator.controllers.choice import fmu_description
+    from orchestrator.scenario import ScenarioError
+
+    if not path.is_file():
+        return None, [f"no such FMU file ({path})"]
+    try:
+        md = fmu_description(path)
+    except ScenarioError as exc:
+        return None, [str(exc).split(": ", 1)[1]]  # without the key: "<name> is not a readable FMU: ..."
+    if md.fmiVersion != "2.0" or md.coSimulation is None:
+        kind = "co-simulation" if md.coSimulation else "model exchange only"
+        return md, [f"an FMI 2.0 co-simulation FMU is needed (got FMI {md.fmiVersion}, {kind})"]
+    problem = binary_problem(path, md)
+    return md, [problem] if problem else []
+
+
+def parameter_problems(path: Path, parameters: dict[str, Any]) -> list[str]:
+    """The parameters to set that the FMU does not have, or not of that type, in the words of a
+    scenario's ``[cosim.controller_parameters]`` check."""
+    from orchestrator.controllers.choice import fmu_parameters, parameter_problem
 
     known = fmu_parameters(path)
-    problems = []
-    for name, value in parameters.items():
-        parameter = known.get(name)
-        if parameter is None:
-            problems.append(f"{name} = {value!r}: no such parameter")
-        elif (problem := _type_problem(value, parameter.type)) is not None:
-            problems.append(f"{name} = {value!r}: {problem}")
+    whose = f"the controller FMU {path.name}"
+    return [p for name, value in parameters.items() if (p := parameter_problem(name, value, known, whose))]
+
+
+_USABLE: dict[tuple[str, str, int], list[str]] = {}  # (sha256, parameters, iterations) -> problems
+
+
+def usable_problems(path: Path, parameters: dict[str, Any] | None = None, iterations: int = 0) -> list[str]:
+    """What makes the FMU at ``path`` unusable as the levitation controller of a co-simulation
+    with ``parameters`` and ``iterations`` corrector passes: the checks of
+    :func:`check_controller` up to the dependencies (the file, its binary, the interface and
+    units, the parameters, state rollback, an undeclared feedthrough), in its words; empty if
+    none. Checked once per FMU content, parameters and iterations."""
+    import json
+
+    from orchestrator.controllers.choice import fmu_sha256
+
+    md, problems = file_problems(path)
     if problems:
-        report.add("parameters", FAIL, f"its parameters: {describe(known)}", problems)
-    else:
-        report.add("parameters", PASS, ", ".join(f"{k} = {v!r}" for k, v in parameters.items()))
+        return problems
+    parameters = dict(parameters or {})
+    key = (fmu_sha256(path), json.dumps(parameters, sort_keys=True, default=str), iterations)
+    if key not in _USABLE:
+        interface = interface_problems(md)
+        problems = interface.problems or parameter_problems(path, parameters)
+        if not problems and (state := state_problem(md, iterations)):
+            problems = [state]
+        if not problems:
+            item = dependency_check(path, md, interface.optional, parameters)
+            problems = [f"{item.text}: {'; '.join(item.details)}" if item.details else item.text] if item.verdict == FAIL else []
+        _USABLE[key] = problems
+    return list(_USABLE[key])
 
 
 # --- dependencies -------------------------------------------------------------------------------
@@ -218,7 +268,9 @@ def measure_dependencies(
         unit.free()
 
 
-def _check_dependencies(report: CheckReport, path: Path, md: Any, optional: dict[str, bool], parameters: dict) -> None:
+def dependency_check(path: Path, md: Any, optional: dict[str, bool], parameters: dict) -> CheckItem:
+    """The ``dependencies`` line of the verdict (or ``initialisation``, if the FMU does not
+    initialise with ``parameters``): the declared direct dependencies against the measured ones."""
     ports = [p for p in PORTS if p.required or optional.get(p.name)]
     inputs = [n for p in ports if p.causality == "input" for n in p.names()]
     outputs = [n for p in ports if p.causality == "output" for n in p.names()]
@@ -227,10 +279,10 @@ def _check_dependencies(report: CheckReport, path: Path, md: Any, optional: dict
     if isinstance(measured, str):
         if measured.startswith("initialisation"):
             given = ", ".join(f"{k} = {v!r}" for k, v in parameters.items())
-            report.add("initialisation", FAIL, measured.split(": ", 1)[1] + (f" (parameters set: {given})" if given else ""))
-        else:
-            report.add("dependencies", FAIL, f"the FMU failed when probed at t = 0: {measured}")
-        return
+            return CheckItem(
+                "initialisation", FAIL, measured.split(": ", 1)[1] + (f" (parameters set: {given})" if given else "")
+            )
+        return CheckItem("dependencies", FAIL, f"the FMU failed when probed at t = 0: {measured}")
     missing, extra, undeclared = [], [], []
     for name in outputs:
         found = measured[name]
@@ -244,21 +296,18 @@ def _check_dependencies(report: CheckReport, path: Path, md: Any, optional: dict
             extra.append(name)
     summary = f"measured: voltage[1] depends directly on {', '.join(sorted(measured['voltage[1]'])) or 'no input'}"
     if missing:
-        report.add(
+        return CheckItem(
             "dependencies",
             FAIL,
             "an undeclared feedthrough: the master orders the exchange by the declaration and would read a stale voltage",
             missing,
         )
-    elif undeclared:
-        report.add(
-            "dependencies",
-            WARN,
-            f"{len(undeclared)} outputs declare no dependencies (= every input; conservative); {summary}",
+    if undeclared:
+        return CheckItem(
+            "dependencies", WARN, f"{len(undeclared)} outputs declare no dependencies (= every input; conservative); {summary}"
         )
-    else:
-        note = f"; {len(extra)} declare more than measured (conservative)" if extra else ""
-        report.add("dependencies", PASS, f"declared and {summary}{note}")
+    note = f"; {len(extra)} declare more than measured (conservative)" if extra else ""
+    return CheckItem("dependencies", PASS, f"declared and {summary}{note}")
 
 
 # --- the closed-loop tests ----------------------------------------------------------------------
@@ -357,4 +406,12 @@ def _check_closed_loop(report: CheckReport, path: Path, parameters: dict) -> Non
         )
 
 
-__all__ = ["CheckReport", "check_controller", "measure_dependencies", "smoke_scenario", "smoke_system", "N_CHANNELS"]
+__all__ = [
+    "CheckReport",
+    "check_controller",
+    "measure_dependencies",
+    "usable_problems",
+    "smoke_scenario",
+    "smoke_system",
+    "N_CHANNELS",
+]

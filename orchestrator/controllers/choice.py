@@ -13,12 +13,19 @@ modelDescription is generated, so they are the same names; ``rate_outputs`` is a
 parameter only), for a user's FMU those of its ``modelDescription.xml``. Our two
 controllers are also equations the monolithic engine integrates (:func:`state_space`, the
 same model modules as their FMUs); a user's FMU is not, and the monolithic engine refuses
-it (:func:`require_equations`).
+it (:func:`require_equations`); the co-simulation refuses one it cannot run, in the words of
+``maglev controller check`` (:func:`require_usable`).
+
+A user's FMU is identified by its content, the SHA-256 of its file (:func:`fmu_sha256`,
+:func:`content_id`), wherever the project fingerprints or caches by FMU; our two by the
+sources their FMUs are built from (:func:`builtin_sources_sha256`). What a summary says of
+the controller: :func:`summary_keys`.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -97,16 +104,55 @@ def model_parameters(model: ControllerModel) -> dict[str, Parameter]:
     return out
 
 
-_DESCRIPTIONS: dict[tuple[str, int, int], Any] = {}  # (path, mtime, size) -> model description
+# --- what identifies an FMU: its content ------------------------------------------------------
+_HASHES: dict[tuple, str] = {}  # the stat of a file (or of the sources of our FMU) -> its SHA-256
+_DESCRIPTIONS: dict[str, Any] = {}  # SHA-256 of the file -> its model description
+
+
+def fmu_sha256(path: Path) -> str:
+    """The SHA-256 (hex) of the FMU file's bytes: what identifies a user's FMU wherever the
+    project fingerprints or caches by FMU (a GUID does not: hand-written FMUs and some tools
+    keep it between builds). Hashed once per file version: the cache key holds the change
+    time, which any write or rename of the file moves, even a copy that keeps the
+    modification time."""
+    stat = path.stat()
+    key = (str(path.resolve()), stat.st_size, stat.st_mtime_ns, stat.st_ctime_ns, stat.st_ino)
+    if key not in _HASHES:
+        _HASHES[key] = hashlib.sha256(path.read_bytes()).hexdigest()
+    return _HASHES[key]
+
+
+def builtin_sources_sha256(model: ControllerModel) -> str:
+    """The SHA-256 (hex) of the sources our build makes the FMUs of UTM-01 or the PID from
+    (the Python FMU's and the native FMU's, and the build scripts): their FMUs' content is a
+    function of these, the same on every machine, whichever kind runs."""
+    from fmus import build as python_build
+    from fmus.native import build as native_build
+
+    sources = [*python_build.SPECS[model.fmu_key].sources, *native_build.SPECS[model.fmu_key].sources]
+    return files_sha256(list(dict.fromkeys([*sources, Path(native_build.__file__).resolve()])))
+
+
+def files_sha256(files: list[Path], root: Path | None = None) -> str:
+    """The SHA-256 (hex) of the names (relative to ``root``, else the bare names) and bytes of
+    ``files`` in their order; hashed once per version of the files."""
+    stats = [f.stat() for f in files]
+    key = tuple((str(f), st.st_size, st.st_mtime_ns, st.st_ctime_ns) for f, st in zip(files, stats))
+    if key not in _HASHES:
+        digest = hashlib.sha256()
+        for f in files:
+            name = f.relative_to(root).as_posix() if root is not None else f.name
+            digest.update(name.encode() + b"\0" + f.read_bytes() + b"\0")
+        _HASHES[key] = digest.hexdigest()
+    return _HASHES[key]
 
 
 def fmu_description(path: Path) -> Any:
-    """fmpy's model description of an FMU file, read once per file version; a ScenarioError
+    """fmpy's model description of an FMU file, read once per file content; a ScenarioError
     if it is not a readable FMU."""
     from fmpy import read_model_description
 
-    stat = path.stat()
-    key = (str(path.resolve()), stat.st_mtime_ns, stat.st_size)
+    key = fmu_sha256(path)
     if key not in _DESCRIPTIONS:
         try:
             _DESCRIPTIONS[key] = read_model_description(str(path))
@@ -150,6 +196,17 @@ def _type_problem(value: Any, kind: str) -> str | None:
     return None
 
 
+def parameter_problem(name: str, value: Any, known: dict[str, Parameter], whose: str) -> str | None:
+    """Why ``name = value`` cannot be set on the controller ``whose`` with the parameters
+    ``known`` (None: it can), e.g. ``kq = 1.0: the controller FMU X.fmu has no parameter 'kq';
+    its parameters: kp (Real), ...``."""
+    parameter = known.get(name)
+    if parameter is None:
+        return f"{name} = {value!r}: {whose} has no parameter {name!r}; its parameters: {describe(known)}"
+    problem = _type_problem(value, parameter.type)
+    return f"{name} = {value!r}: {problem}; the parameters of {whose}: {describe(known)}" if problem else None
+
+
 def check_parameters(scenario: Scenario) -> None:
     """Every ``[cosim.controller_parameters]`` name is a parameter of the scenario's controller,
     of the right type (and, for UTM-01 and the PID, an allowed value); a ScenarioError names
@@ -167,14 +224,9 @@ def check_parameters(scenario: Scenario) -> None:
             return
         known, whose = fmu_parameters(path), f"the controller FMU {path.name}"
     for name, value in given.items():
-        parameter = known.get(name)
-        if parameter is None:
-            raise ScenarioError(
-                f"{WHERE} {name} = {value!r}: {whose} has no parameter {name!r}; its parameters: {describe(known)}"
-            )
-        problem = _type_problem(value, parameter.type)
+        problem = parameter_problem(name, value, known, whose)
         if problem:
-            raise ScenarioError(f"{WHERE} {name} = {value!r}: {problem}; the parameters of {whose}: {describe(known)}")
+            raise ScenarioError(f"{WHERE} {problem}")
     if model is not None:
         model_values(scenario)  # the model's own checks (time constants > 0, ...)
 
@@ -188,6 +240,30 @@ def model_values(scenario: Scenario) -> Any:
         return model.params(**values)
     except ValueError as exc:
         raise ScenarioError(f"{WHERE} {exc} (the {model.title} controller)") from None
+
+
+def require_usable(scenario: Scenario) -> None:
+    """A user's controller FMU that the co-simulation cannot run, or would run wrongly, is a
+    CosimError (exit 2) before anything runs, naming every problem in the words of ``maglev
+    controller check`` (:func:`~orchestrator.controllers.check.usable_problems`): no such file,
+    no binary for this machine, the interface or units not the contract's, parameters it does
+    not have, corrector passes without state rollback, an undeclared feedthrough."""
+    from orchestrator.controllers.check import usable_problems
+    from orchestrator.fmu_unit import CosimError
+
+    path = user_fmu_path(scenario)
+    if path is None:
+        return
+    cosim = scenario.values["cosim"]
+    where = f"[cosim] controller_fmu = {cosim['controller_fmu']!r}"
+    if not path.is_file():
+        raise CosimError(f"{where}: no such FMU file ({path})")
+    problems = usable_problems(path, given_parameters(scenario), cosim["iterations"])
+    if problems:
+        raise CosimError(
+            f"{where}: not usable as the levitation controller: {'; '.join(problems)} "
+            f"(`maglev controller check {path.name}` checks it line by line)"
+        )
 
 
 def require_equations(scenario: Scenario, engine: str = "monolithic") -> ControllerModel:
@@ -238,6 +314,19 @@ def fmu_guid(path: Path) -> str:
     return fmu_description(path).guid
 
 
+def content_id(controller_fmu: str | None, base_dir: Path, engine: str) -> str | None:
+    """The content of the controller FMU a run of ``engine`` runs (``[cosim] controller_fmu``,
+    relative to ``base_dir``): ``sha256:<hex>`` of a user's FMU file, ``sources:<hex>`` of the
+    sources of UTM-01's or the PID's FMU in a co-simulation (:func:`builtin_sources_sha256`);
+    None where no controller FMU runs (the monolithic engines integrate the model module) or
+    a user's FMU does not exist (yet)."""
+    name = CONTROLLER_FMU_NAMES.get(controller_fmu, "utm01" if controller_fmu is None else None)
+    if name is not None:
+        return f"sources:{builtin_sources_sha256(MODELS[name])}" if engine == "cosim" else None
+    path = Path(controller_fmu) if Path(controller_fmu).is_absolute() else Path(base_dir) / controller_fmu
+    return f"sha256:{fmu_sha256(path)}" if path.is_file() else None
+
+
 def label(scenario: Scenario) -> str:
     """The controller in a summary: ``utm01``, ``pid``, or the FMU's file name with its GUID,
     e.g. ``my_controller.fmu (GUID 8a2822c6-f972-...)``."""
@@ -254,3 +343,46 @@ def title(scenario: Scenario) -> str:
     """The controller for people: ``UTM-01``, ``PID`` or the FMU's file name."""
     model = builtin_model(scenario)
     return model.title if model is not None else user_fmu_path(scenario).name
+
+
+def title_with_parameters(scenario: Scenario) -> str:
+    """The controller and the parameters the scenario sets on it: ``PID (kd = 1400.0)``."""
+    given = given_parameters(scenario)
+    return title(scenario) + (f" ({', '.join(f'{k} = {v!r}' for k, v in given.items())})" if given else "")
+
+
+_START_TYPES = {"Real": float, "Integer": int, "Enumeration": int, "String": str}
+
+
+def _start_value(parameter: Parameter) -> Any:
+    """A parameter's start value from a model description (fmpy gives the text) as a value."""
+    if parameter.start is None:
+        return None
+    if parameter.type == "Boolean":
+        return str(parameter.start).lower() in ("true", "1")
+    return _START_TYPES.get(parameter.type, str)(parameter.start)
+
+
+def ran_parameters(scenario: Scenario) -> dict[str, Any]:
+    """Every parameter of the scenario's controller with the value it runs with: for UTM-01 and
+    the PID their model's values (and FMU-only ones given); for a user's FMU the values given,
+    the others at the start values of its modelDescription (none: the FMU does not exist, yet)."""
+    if builtin_model(scenario) is not None:
+        return fmu_parameter_values(scenario)
+    path = user_fmu_path(scenario)
+    if not path.is_file():
+        return {}
+    values = {name: _start_value(p) for name, p in fmu_parameters(path).items()}
+    return {**values, **given_parameters(scenario)}
+
+
+def summary_keys(scenario: Scenario) -> dict[str, Any]:
+    """What a summary says of the controller that ran: ``controller`` (:func:`label`),
+    ``controller_parameters`` (:func:`ran_parameters`) and ``controller_sha256`` (a user's FMU
+    file's SHA-256, which identifies it; None for UTM-01 and the PID, built from the project)."""
+    path = user_fmu_path(scenario)
+    return {
+        "controller": label(scenario),
+        "controller_parameters": ran_parameters(scenario),
+        "controller_sha256": fmu_sha256(path) if path is not None and path.is_file() else None,
+    }

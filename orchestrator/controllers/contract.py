@@ -4,14 +4,19 @@ Eight channels, one per magnet circuit, numbered from the rear. Required: inputs
 and ``gap[c]``, outputs ``voltage[c]``; optional, connected when present: the inputs
 ``acc_rate[c]``, ``gap_rate[c]`` and the output ``voltage_rate[c]``. All Real, SI units,
 deviations from static equilibrium. :func:`interface_problems` checks a model description
-against it, names, causality, types and units (what ``maglev controller check`` reports);
+against it, names, causality, types and units; :func:`binary_problem` that the FMU has a
+binary this machine loads. Every command that takes a controller FMU judges it by these
+(``maglev controller check`` line by line, the others through
+:func:`orchestrator.controllers.choice.require_usable`), with the same words.
 :data:`CONTRACT_UNITS` are the units ``maglev controller build`` declares.
 """
 
 from __future__ import annotations
 
 import re
+import zipfile
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 N_CHANNELS = 8
@@ -139,3 +144,37 @@ def _merge_channels(lines: list[str]) -> list[str]:
 
 
 _CHANNEL = re.compile(r"\b(\w+)\[(\d+)\]")
+
+
+def binary_problem(path: Path, md: Any) -> str | None:
+    """Why this machine cannot load the FMU's binary (None: it can). FMI 2.0 loads
+    ``binaries/<platform>/<modelIdentifier><extension>`` and nothing else: an FMU built for
+    another platform only, or whose library has another name, cannot run here."""
+    from fmpy import platform, sharedLibraryExtension
+
+    ident = md.coSimulation.modelIdentifier
+    expected = f"binaries/{platform}/{ident}{sharedLibraryExtension}"
+    with zipfile.ZipFile(path) as archive:
+        names = archive.namelist()
+    if expected in names:
+        return None
+    binaries = sorted(n for n in names if n.startswith("binaries/") and not n.endswith("/"))
+    here = [n for n in binaries if n.startswith(f"binaries/{platform}/")]
+    if here:
+        return (
+            f"its {platform} binary {', '.join(here)} is not named after its modelIdentifier {ident!r} (FMI 2.0 loads {expected})"
+        )
+    if binaries:
+        return f"no binary for this platform ({platform}: {expected}); it has only {', '.join(binaries)}"
+    return f"no binary at all (FMI 2.0 loads {expected}): compile its sources for {platform} first"
+
+
+def state_problem(md: Any, iterations: int) -> str | None:
+    """Why the FMU cannot run ``iterations`` corrector passes (None: it can, or none asked)."""
+    if iterations <= 0 or md.coSimulation.canGetAndSetFMUstate:
+        return None
+    return (
+        f"[cosim] iterations = {iterations}: corrector passes roll every FMU back to the start of the step, and the "
+        "FMU does not declare canGetAndSetFMUstate; allowed: iterations = 0, or an FMU that can get and set its state "
+        "(a pythonfmu class: implement _get_fmu_state and _set_fmu_state and build it with `maglev controller build`)"
+    )

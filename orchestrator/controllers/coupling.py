@@ -41,9 +41,10 @@ def without_rate_ports(system: SystemDescription) -> SystemDescription:
 # ``maglev compare`` of a user's controller FMU, whose equations only the FMU has, compares
 # against a co-simulation at a quarter of the run's macro step (Gauss-Seidel, no corrector
 # pass). Measured on UTM-01 and the PID against their monolithic runs
-# (bench/bench_controller_coupling.py, docs/own_controller.md): the coupling error falls with
-# the square of the macro step, with the rate ports and without them (then through the mean
-# inputs and the backward secant of the voltage); corrector passes hardly help a controller
+# (bench/bench_controller_coupling.py, docs/own_controller.md): the coupling error falls in
+# proportion to the macro step (first order: the vehicle holds the voltage through a step),
+# with the rate ports and without them (then through the mean inputs); so the reference's own
+# error is about its difference from the same at twice its step. Corrector passes hardly help a controller
 # without rate ports (PID: 2.4 % -> 2.3 % of peak air gap at 1 ms) and cost 3x a pass each.
 REFERENCE_STEP_DIVISOR = 4
 REFERENCE_SCHEME = "gauss-seidel"

@@ -1,4 +1,4 @@
-"""``maglev scorecard [FMU ...] --out DIR``: UTM-01, the PID and a user's controllers on one suite of cases.
+"""``maglev scorecard [FMU ...] --out DIR``: UTM-01, the PID and a user's controllers on one suite of cases, judged.
 
 Every controller runs the same suite (:data:`CASES`), in the co-simulation (Gauss-Seidel),
 the engine that runs any FMU:
@@ -18,7 +18,14 @@ Per controller and case (``scorecard.csv``, one row each): kept levitation or wh
 touched; the air gap's peak |deviation|, its smallest value (closest approach) and RMS;
 Sperling Wz and ISO 2631-1 weighted RMS of the car body; the peak voltage deviation and
 the peak current; the coil power ``R i^2`` of the 8 circuits (mean and peak) and its energy
-per km. ``scorecard.md`` has the tables, ``scorecard.png`` the controllers side by side.
+per km. ``scorecard.md`` has the verdict (:func:`judge`: the best of every case and metric,
+lower is better, the critical speed higher; :func:`tally`: who is better at what) and the
+tables, ``scorecard.png`` the controllers side by side.
+
+**Only what changed runs.** A row's fingerprint (:func:`row_fingerprint`) hashes what it
+depends on: the case, the controller FMU's content, the code. :func:`write_scorecard` keeps
+each row under it, and :func:`run_scorecard` with ``reuse_dir`` takes a stored row again
+instead of running it: scoring one new controller costs its suite only.
 
 **Fair to every controller.** All run at :data:`MACRO_STEP_S` (0.25 ms), with or without
 the optional rate ports: the vehicle holds the voltage through a step, so the coupling error
@@ -34,6 +41,7 @@ critical speed too), then the bisections.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import io
 import json
 import math
@@ -93,37 +101,56 @@ class Contender:
     name: str  # "UTM-01", "PID", or the FMU's file stem
     controller_fmu: str | None  # [cosim] controller_fmu (None: UTM-01)
     label: str  # the summary's `controller`: utm01, pid, or file name with GUID
-    has_rate_ports: bool
+    rate_ports: tuple[str, ...]  # its optional rate ports, each connected on its own (all 8 channels)
+    content: str  # what identifies its FMU: the sources of ours, the SHA-256 of a user's file
 
     @property
     def macro_step_s(self) -> float:
         return MACRO_STEP_S
 
+    @property
+    def rate_ports_text(self) -> str:
+        """``acc_rate, gap_rate, voltage_rate``, ``acc_rate, gap_rate`` or ``none``."""
+        return ", ".join(self.rate_ports) or "none"
+
 
 def contenders(fmus: list[str | os.PathLike] | None = None, builtin: tuple[str, ...] = BUILTIN) -> list[Contender]:
-    """UTM-01 and the PID (``builtin``) and each FMU, each checked to be a controller FMU (the
-    interface of the contract; a ScenarioError names what is wrong)."""
+    """UTM-01 and the PID (``builtin``) and each FMU, each checked as every command checks a
+    controller FMU (:func:`~orchestrator.controllers.check.usable_problems`; a CosimError in its
+    words names what is wrong)."""
     from fmus.build import ensure_fmus
-    from orchestrator.controllers.choice import MODELS, fmu_description
+    from orchestrator.controllers.check import usable_problems
+    from orchestrator.controllers.choice import MODELS, content_id, fmu_description
     from orchestrator.controllers.contract import interface_problems
+    from orchestrator.fmu_unit import CosimError
 
     unknown = sorted(set(builtin) - set(MODELS))
     if unknown:
         raise ScenarioError(f"controllers {unknown}: unknown; allowed: {sorted(MODELS)}")
-    ensure_fmus(keys=["vehicle", "guideway", *(MODELS[b].fmu_key for b in builtin)])  # built once, here
-    out = [Contender(MODELS[b].title, None if b == "utm01" else b, b, True) for b in builtin]
+    if not builtin and not fmus:
+        raise ScenarioError("no controller to score: give controller FMUs, or some of our controllers (utm01, pid)")
+    paths = ensure_fmus(keys=["vehicle", "guideway", *(MODELS[b].fmu_key for b in builtin)])  # built once, here
+    out = []
+    for b in builtin:
+        ports = interface_problems(fmu_description(paths[MODELS[b].fmu_key])).optional
+        given = None if b == "utm01" else b
+        present = tuple(k for k, has in ports.items() if has)
+        out.append(Contender(MODELS[b].title, given, b, present, content_id(given, Path("."), "cosim")))
     names = {c.name for c in out}
     for fmu in fmus or []:
         path = Path(fmu).resolve()
         if not path.is_file():
             raise ScenarioError(f"controller FMU {str(fmu)!r}: no such file")
+        problems = usable_problems(path)
+        if problems:
+            raise CosimError(f"controller FMU {str(fmu)!r}: not usable as the levitation controller: {'; '.join(problems)}")
         md = fmu_description(path)
-        interface = interface_problems(md)
-        if interface.problems:
-            raise ScenarioError(f"{path.name}: not a controller FMU of the contract: {'; '.join(interface.problems)}")
+        present = tuple(k for k, has in interface_problems(md).optional.items() if has)
         name = path.stem if path.stem not in names else f"{path.stem} ({len(names)})"
         names.add(name)
-        out.append(Contender(name, str(path), f"{path.name} (GUID {md.guid})", all(interface.optional.values())))
+        out.append(
+            Contender(name, str(path), f"{path.name} (GUID {md.guid})", present, content_id(str(path), Path("."), "cosim"))
+        )
     return out
 
 
@@ -243,7 +270,8 @@ class Scorecard:
     cases: tuple[Case, ...]
     wall_time_s: float
     workers: int
-    suite_run_time_s: dict[str, float]  # per controller: the sum of its runs' wall times
+    suite_run_time_s: dict[str, float]  # per controller: the sum of its runs' wall times (this time)
+    reused: list[tuple[str, str]] = dataclasses.field(default_factory=list)  # (controller, case) of rows taken again
 
     def frame(self):
         import pandas as pd
@@ -272,23 +300,30 @@ def run_scorecard(
     *,
     builtin: tuple[str, ...] = BUILTIN,
     workers: int | None = None,
-    cases: tuple[Case, ...] = CASES,
+    cases: tuple[Case, ...] | None = None,
     base: Scenario | None = None,
     progress: bool = False,
+    reuse_dir: str | os.PathLike | None = None,
 ) -> Scorecard:
     """Run the suite for UTM-01, the PID (``builtin``) and each FMU; ``workers`` processes
-    (default all cores). ``cases`` and ``base`` (default: the Fig. 7 scenario) exist for tests."""
+    (default all cores). ``cases`` (default :data:`CASES`) and ``base`` (default: the Fig. 7
+    scenario) exist for tests and a shorter suite. ``reuse_dir``: a scorecard's folder, whose
+    stored rows (:func:`write_scorecard`) are taken again where their fingerprint
+    (:func:`row_fingerprint`) is the same instead of being run."""
     from tqdm import tqdm
 
     from orchestrator.sweep.executors import default_workers, execute_runs, make_executor
 
     started = time.perf_counter()
     base = base or load_scenario(BASE_SCENARIO)
+    cases = tuple(cases or CASES)
     entrants = contenders(fmus, builtin)
+    fingerprints = {(c.name, case.name): row_fingerprint(c, case, base) for c in entrants for case in cases}
+    stored = {key: row for key, fp in fingerprints.items() if reuse_dir and (row := read_row(reuse_dir, fp))}
     tasks: list[tuple[str, str, dict, str]] = []
     scans: dict[tuple[str, str], Any] = {}
     for contender in entrants:
-        for case in cases:
+        for case in (c for c in cases if (contender.name, c.name) not in stored):
             if case.bisect:
                 stability = _stability_case(contender, case, base)
                 scans[(contender.name, case.name)] = stability
@@ -299,7 +334,7 @@ def run_scorecard(
                 scenario = case_scenario(contender, case, base)
                 tasks.append((contender.name, case.name, scenario.to_dict(), str(scenario.base_dir)))
     n_workers = workers or default_workers()
-    executor = make_executor(n_workers)
+    executor = make_executor(n_workers) if tasks else None
     results: dict[tuple[str, str], dict[str, Any]] = {}
     bar = tqdm(total=len(tasks) + len(scans), desc="scorecard", unit="run", disable=not progress, leave=False)
 
@@ -309,7 +344,8 @@ def run_scorecard(
 
     rows_bisect: dict[tuple[str, str], dict[str, Any]] = {}
     try:
-        execute_runs(tasks, executor, done, task=_run_task, cost=_task_cost)
+        if tasks:
+            execute_runs(tasks, executor, done, task=_run_task, cost=_task_cost)
         bisect_tasks = []
         for (name, case_name), stability in scans.items():
             scanned = {v: results[(name, f"{case_name}@{v:g}")] for v in stability.settings.scan_values()}
@@ -319,32 +355,80 @@ def run_scorecard(
             rows_bisect[(item[0], item[1])] = row
             bar.update(1)
 
-        execute_runs(bisect_tasks, executor, bisected, task=_bisect_item, cost=lambda item: 0.0)
+        if bisect_tasks:
+            execute_runs(bisect_tasks, executor, bisected, task=_bisect_item, cost=lambda item: 0.0)
     finally:
         bar.close()
-        executor.shutdown(wait=True, cancel_futures=True)
+        if executor is not None:
+            executor.shutdown(wait=True, cancel_futures=True)
     rows = []
     run_time = {c.name: 0.0 for c in entrants}
     for (name, _case), outcome in results.items():
         run_time[name] += float(outcome.get("wall_time_s") or 0.0)
     for contender in entrants:
         for case in cases:
+            key = (contender.name, case.name)
             row: dict[str, Any] = {
                 "controller": contender.name,
                 "case": case.name,
                 "controller_id": contender.label,
                 "macro_step_s": contender.macro_step_s,
-                "rate_ports": contender.has_rate_ports,
+                "rate_ports": contender.rate_ports_text,
                 "description": case.description,
+                "fingerprint": fingerprints[key],
             }
-            if case.bisect:
-                row.update(_critical_row(rows_bisect.get((contender.name, case.name), {}), case.bisect))
+            if key in stored:
+                row.update(stored[key])
+            elif case.bisect:
+                row.update(_critical_row(rows_bisect.get(key, {}), case.bisect))
             else:
-                row.update(results.get((contender.name, case.name), {"status": "error"}))
+                row.update(results.get(key, {"status": "error"}))
             rows.append(row)
     for key, row in rows_bisect.items():
         run_time[key[0]] += float(row.get("bisection_wall_time_s") or 0.0)
-    return Scorecard(rows, entrants, tuple(cases), time.perf_counter() - started, n_workers, run_time)
+    reused = [key for key in fingerprints if key in stored]
+    return Scorecard(rows, entrants, cases, time.perf_counter() - started, n_workers, run_time, reused)
+
+
+# --- rows taken again: by the fingerprint of what makes them --------------------------------------
+ROWS_DIR = "rows"  # in a scorecard's folder: one JSON file per row, named by its fingerprint
+ROW_KEYS = ("controller", "case", "controller_id", "macro_step_s", "rate_ports", "description", "fingerprint")  # not stored
+CODE_FOLDERS = ("fmus", "orchestrator")  # the code a row comes from (not orchestrator/report, the paper's studies)
+CODE_SUFFIXES = (".py", ".c", ".h", ".csv")
+
+
+def code_sha256() -> str:
+    """The SHA-256 of the code a row comes from: every model, FMU and build source under
+    ``fmus/`` and the master, results, metrics and scorecard code under ``orchestrator/``."""
+    from orchestrator.controllers.choice import files_sha256
+
+    root = Path(__file__).resolve().parents[2]
+    files = [
+        f
+        for folder in CODE_FOLDERS
+        for f in sorted((root / folder).rglob("*"))
+        if f.suffix in CODE_SUFFIXES and "__pycache__" not in f.parts and "report" not in f.relative_to(root).parts[1:2]
+    ]
+    return files_sha256(files, root)
+
+
+def row_fingerprint(contender: Contender, case: Case, base: Scenario) -> str:
+    """What a row depends on, hashed: the case's scenario (without where the controller FMU
+    lies), its bisection, the controller FMU's content, the macro step, the sampling of the
+    metrics and the code (:func:`code_sha256`). A row stored with the same fingerprint is the
+    row this scorecard would compute."""
+    scenario = case_scenario(contender, case, base).to_dict()
+    scenario["cosim"].pop("controller_fmu", None)  # its content (below) identifies it, not its path
+    identity = [scenario, case.bisect, contender.content, MACRO_STEP_S, SAMPLE_INTERVAL_S, code_sha256()]
+    return hashlib.sha256(json.dumps(identity, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def read_row(folder: str | os.PathLike, fingerprint: str) -> dict[str, Any] | None:
+    """The stored metrics of the row with ``fingerprint`` in a scorecard's folder (None: none)."""
+    try:
+        return json.loads((Path(folder) / ROWS_DIR / f"{fingerprint}.json").read_text())
+    except (OSError, ValueError):
+        return None
 
 
 def _bisect_item(item: tuple[str, str, Any, dict]) -> dict[str, Any]:
@@ -380,19 +464,117 @@ def _critical_row(row: dict[str, Any], bisect: dict[str, Any]) -> dict[str, Any]
     return out
 
 
-# --- files ----------------------------------------------------------------------------------------
-METRICS = (  # (column, what, unit): the panels of scorecard.png and the rows of scorecard.md
-    ("airgap_dev_peak_mm", "air gap: largest deviation (either way)", "mm"),
-    ("airgap_dev_rms_mm", "air gap: RMS deviation", "mm"),
-    ("sperling_wz", "car body: Sperling Wz", ""),
-    ("iso2631_wrms_m_s2", "car body: ISO 2631 weighted RMS", "m/s²"),
-    ("voltage_dev_max_v", "peak voltage deviation", "V"),
-    ("current_max_a", "peak current", "A"),
-    ("coil_power_mean_kw", "coil power R i², mean (8 circuits)", "kW"),
-    ("coil_energy_kj_per_km", "coil energy per km", "kJ/km"),
+# --- the judgement: which controller is better at what -------------------------------------------
+# (column, what, unit, category): the panels of scorecard.png and the rows of scorecard.md.
+# Every one is better lower: a smaller gap deviation, a smoother ride, less voltage, current and
+# power for the same guideway; the critical speed (a case of its own) is better higher.
+METRICS = (
+    ("airgap_dev_peak_mm", "air gap: largest deviation (either way)", "mm", "air gap"),
+    ("airgap_dev_rms_mm", "air gap: RMS deviation", "mm", "air gap"),
+    ("sperling_wz", "car body: Sperling Wz", "", "comfort"),
+    ("iso2631_wrms_m_s2", "car body: ISO 2631 weighted RMS", "m/s²", "comfort"),
+    ("voltage_dev_max_v", "peak voltage deviation", "V", "voltage"),
+    ("current_max_a", "peak current", "A", "current and power"),
+    ("coil_power_mean_kw", "coil power R i², mean (8 circuits)", "kW", "current and power"),
+    ("coil_energy_kj_per_km", "coil energy per km", "kJ/km", "current and power"),
 )
+CRITICAL = "critical speed"  # the category of the bisected cases
+CATEGORIES = (*dict.fromkeys(m[3] for m in METRICS), CRITICAL)
+# values within 1 % of the best are as good: the coupling at the scorecard's 0.25 ms moves every
+# metric by less (UTM-01 0.022 %, the PID 0.38 %, peak voltages 0.9 %: docs/own_controller.md)
+TIE_REL = 0.01
 
 
+def _number(value: Any) -> float | None:
+    return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) else None
+
+
+def _critical_value(row: dict[str, Any]) -> float | None:
+    """The critical speed to rank by (higher is better): no contact up to the scan's top counts
+    as infinite, a contact already at its bottom as that speed; None for an error."""
+    result = row.get("critical_speed_result")
+    if result == "stable":
+        return math.inf
+    if result == "diverges":
+        return _number(row.get("critical_speed_kmh"))
+    return _number(row.get("scan_low_kmh")) if result == "diverges at low" else None
+
+
+def best_of(values: dict[str, float | None], lower_is_better: bool = True, tie: float = TIE_REL) -> list[str]:
+    """The names whose value is the best, or within ``tie`` (relative) of it; none without values."""
+    known = {k: v for k, v in values.items() if v is not None}
+    if not known:
+        return []
+    best = min(known.values()) if lower_is_better else max(known.values())
+    if math.isinf(best):
+        return [k for k, v in known.items() if v == best]
+    return [k for k, v in known.items() if abs(v - best) <= tie * abs(best) + 1e-12]
+
+
+def judge(card: Scorecard) -> dict[tuple[str, str], list[str]]:
+    """``(case, column) -> the best controllers``: per metric of every case the lowest values
+    (:func:`best_of`) among the controllers that kept levitation there (a run that touched the
+    rail has metrics of part of the run only); per bisected case the highest critical speed
+    (``critical_speed_kmh``), within the bisection's tolerance."""
+    names = [c.name for c in card.contenders]
+    by = {(r["controller"], r["case"]): r for r in card.rows}
+    best: dict[tuple[str, str], list[str]] = {}
+    for case in card.cases:
+        rows = {n: by[(n, case.name)] for n in names}
+        if case.bisect:
+            speeds = {n: _critical_value(r) for n, r in rows.items()}
+            tolerance = float(case.bisect.get("tolerance", 0.0))
+            top = max((v for v in speeds.values() if v is not None), default=None)
+            if top is not None:
+                best[(case.name, "critical_speed_kmh")] = [
+                    n for n, v in speeds.items() if v is not None and (v == top or top - v <= tolerance)
+                ]
+            continue
+        kept = {n: r for n, r in rows.items() if r.get("status") == "ok" and r.get("kept_levitation")}
+        for column, *_ in METRICS:
+            best[(case.name, column)] = best_of({n: _number(r.get(column)) for n, r in kept.items()})
+    return best
+
+
+def tally(card: Scorecard, best: dict[tuple[str, str], list[str]]) -> dict[str, dict[str, tuple[int, int]]]:
+    """``category -> controller -> (times best, times judged)`` over the cases and metrics."""
+    category = {m[0]: m[3] for m in METRICS} | {"critical_speed_kmh": CRITICAL}
+    out: dict[str, dict[str, list[int]]] = {cat: {c.name: [0, 0] for c in card.contenders} for cat in CATEGORIES}
+    for (_case, column), winners in best.items():
+        for name in out[category[column]]:
+            out[category[column]][name][1] += 1
+            out[category[column]][name][0] += name in winners
+    return {
+        cat: {name: (n[0], n[1]) for name, n in counts.items()}
+        for cat, counts in out.items()
+        if any(n[1] for n in counts.values())
+    }
+
+
+def verdict_lines(card: Scorecard, best: dict[tuple[str, str], list[str]]) -> list[str]:
+    """The summary of ``scorecard.md``: per category how often each controller is the best, and
+    who is better at what."""
+    names = [c.name for c in card.contenders]
+    counts = tally(card, best)
+    lines = ["## Verdict", ""]
+    lines.append(
+        f"Lower is better for every metric, higher for the critical speed; the best of a case is **bold** (values within "
+        f"{100 * TIE_REL:g} % of it count as as good: the coupling error at 0.25 ms is smaller); a controller that touched "
+        "the rail in a case is not ranked on that case's metrics."
+    )
+    lines += ["", "| best in (cases x metrics) | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for cat, per in counts.items():
+        lines.append(f"| {cat} | " + " | ".join(f"{per[n][0]} of {per[n][1]}" for n in names) + " |")
+    lines.append("")
+    for cat, per in counts.items():
+        most = max(k for k, _ in per.values())
+        winners = [n for n in names if per[n][0] == most]
+        text = "no controller kept levitation to be judged" if most == 0 else " and ".join(winners)
+        lines.append(f"- **{cat}**: {text}" + (f" ({most} of {per[winners[0]][1]})" if most else ""))
+    return lines + [""]
+
+
+# --- files ----------------------------------------------------------------------------------------
 def _fmt(value: Any, digits: int = 4) -> str:
     if value is None or (isinstance(value, float) and not math.isfinite(value)):
         return "–"
@@ -424,39 +606,48 @@ def critical_text(row: dict[str, Any]) -> str:
     return "error"
 
 
+def _bold(text: str, best: bool) -> str:
+    return f"**{text}**" if best else text
+
+
 def markdown(card: Scorecard) -> str:
-    """``scorecard.md``: what ran, then one table per case (controllers side by side)."""
+    """``scorecard.md``: what ran, the verdict, then one table per case (controllers side by
+    side, the best in bold)."""
     names = [c.name for c in card.contenders]
+    best = judge(card)
     lines = ["# Controller scorecard", ""]
     lines.append("| controller | FMU | rate ports | macro step | runs' wall time (sum) |")
     lines.append("|---|---|---|---|---|")
     for c in card.contenders:
-        ports = "all" if c.has_rate_ports else "not all"
-        lines.append(f"| {c.name} | {c.label} | {ports} | {c.macro_step_s * 1e3:g} ms | {card.suite_run_time_s[c.name]:.1f} s |")
+        step, took = f"{c.macro_step_s * 1e3:g} ms", f"{card.suite_run_time_s[c.name]:.1f} s"
+        lines.append(f"| {c.name} | {c.label} | {c.rate_ports_text} | {step} | {took} |")
+    reused = f" {len(card.reused)} of its {len(card.rows)} rows are taken again from earlier runs (the same fingerprint)."
     lines += [
         "",
-        f"Co-simulation, Gauss-Seidel; {card.workers} worker processes; the whole scorecard took {card.wall_time_s:.1f} s.",
+        f"Co-simulation, Gauss-Seidel; {card.workers} worker processes; the whole scorecard took {card.wall_time_s:.1f} s."
+        + (reused if card.reused else ""),
         "Every case is the Fig. 7 case (300 km/h, KIMM02, deflection ratio 3000, 750 m, nonlinear) with one change.",
         "",
+        *verdict_lines(card, best),
     ]
     by = {(r["controller"], r["case"]): r for r in card.rows}
-    for case in dict.fromkeys(r["case"] for r in card.rows):
-        first = by[(names[0], case)]
-        lines += [f"## {case}: {first['description']}", ""]
-        lines.append("| | " + " | ".join(names) + " |")
-        lines.append("|---|" + "---|" * len(names))
-        if first.get("critical_speed_result") is not None or "critical_speed_kmh" in first:
-            lines.append(
-                "| first speed that touches the rail | " + " | ".join(critical_text(by[(n, case)]) for n in names) + " |"
-            )
-            lines.append("| runs | " + " | ".join(_fmt(by[(n, case)].get("runs")) for n in names) + " |")
+    for case in card.cases:
+        first = by[(names[0], case.name)]
+        lines += [f"## {case.name}: {first['description']}", ""]
+        lines.append("| | better | " + " | ".join(names) + " |")
+        lines.append("|---|---|" + "---|" * len(names))
+        if case.bisect:
+            winners = best.get((case.name, "critical_speed_kmh"), [])
+            cells = [_bold(critical_text(by[(n, case.name)]), n in winners) for n in names]
+            lines.append("| first speed that touches the rail | higher | " + " | ".join(cells) + " |")
+            lines.append("| runs | | " + " | ".join(_fmt(by[(n, case.name)].get("runs")) for n in names) + " |")
             lines.append("")
             continue
-        lines.append("| levitation | " + " | ".join(levitation_text(by[(n, case)]) for n in names) + " |")
-        for column, what, unit in METRICS:
-            lines.append(
-                f"| {what}{f' [{unit}]' if unit else ''} | " + " | ".join(_fmt(by[(n, case)].get(column)) for n in names) + " |"
-            )
+        lines.append("| levitation | kept | " + " | ".join(levitation_text(by[(n, case.name)]) for n in names) + " |")
+        for column, what, unit, _category in METRICS:
+            winners = best.get((case.name, column), [])
+            cells = [_bold(_fmt(by[(n, case.name)].get(column)), n in winners) for n in names]
+            lines.append(f"| {what}{f' [{unit}]' if unit else ''} | lower | " + " | ".join(cells) + " |")
         lines.append("")
     lines.append("Metrics of a run that touched the rail cover it up to the contact.")
     return "\n".join(lines) + "\n"
@@ -464,21 +655,21 @@ def markdown(card: Scorecard) -> str:
 
 def figure(card: Scorecard):
     """The controllers side by side: a panel per metric, grouped bars per case (hatched where
-    the vehicle touched the rail), and the critical speed."""
+    the vehicle touched the rail), and the critical speed; each panel says which way is better."""
     from matplotlib.figure import Figure
 
     names = [c.name for c in card.contenders]
     by = {(r["controller"], r["case"]): r for r in card.rows}
-    runs = [c for c in dict.fromkeys(r["case"] for r in card.rows) if "critical_speed_result" not in by[(names[0], c)]]
-    critical = [c for c in dict.fromkeys(r["case"] for r in card.rows) if c not in runs]
+    runs = [c.name for c in card.cases if not c.bisect]
+    critical = [c.name for c in card.cases if c.bisect]
     panels = len(METRICS) + len(critical)
     cols = 3
-    fig = Figure(figsize=(15, 3.2 * math.ceil(panels / cols)))
+    fig = Figure(figsize=(15, 3.4 * math.ceil(panels / cols)))
     axes = fig.subplots(math.ceil(panels / cols), cols, squeeze=False).ravel()
     width = 0.8 / max(1, len(names))
     x = np.arange(len(runs))
     colors = [f"C{i}" for i in range(len(names))]
-    for ax, (column, what, unit) in zip(axes, METRICS):
+    for ax, (column, what, unit, _category) in zip(axes, METRICS):
         for i, name in enumerate(names):
             values = [by[(name, c)].get(column) for c in runs]
             heights = [v if isinstance(v, (int, float)) and v is not None and math.isfinite(v) else 0.0 for v in values]
@@ -488,7 +679,7 @@ def figure(card: Scorecard):
                 if hit:
                     bar.set_hatch("xx")
                     bar.set_alpha(0.6)
-        ax.set_title(what + (f" [{unit}]" if unit else ""), fontsize=9)
+        ax.set_title(what + (f" [{unit}]" if unit else "") + "\n(lower is better)", fontsize=9)
         ax.set_xticks(x)
         ax.set_xticklabels(runs, rotation=20, fontsize=7)
         ax.grid(True, axis="y", alpha=0.3)
@@ -502,8 +693,8 @@ def figure(card: Scorecard):
                 bar.set_alpha(0.35)  # no contact up to the top of the scan
             ax.text(i, height, critical_text(row).split(" (")[0], ha="center", va="bottom", fontsize=7)
         ax.set_xticks(range(len(names)))
-        ax.set_xticklabels(names, fontsize=8)
-        ax.set_title(f"{case}: first speed that touches the rail [km/h] (light: none up to the scan's top)", fontsize=8)
+        ax.set_xticklabels(names, rotation=20, fontsize=7)
+        ax.set_title(f"{case}: first speed touching the rail [km/h]\n(higher is better; light: none up to the top)", fontsize=9)
         ax.grid(True, axis="y", alpha=0.3)
     for ax in axes[panels:]:
         ax.set_visible(False)
@@ -517,8 +708,11 @@ CSV_FIRST = ("controller", "case", "status", "levitation")
 
 
 def write_scorecard(card: Scorecard, out_dir: str | os.PathLike) -> dict[str, Path]:
-    """Write ``scorecard.csv``, ``scorecard.md``, ``scorecard.png`` and ``scorecard.json`` (what
-    ran, the timings) into ``out_dir``, each whole or not at all."""
+    """Write ``scorecard.csv`` (with ``best_in``: the metrics of the case in which the
+    controller is the best), ``scorecard.md``, ``scorecard.png`` and ``scorecard.json`` (what
+    ran, the timings, the rows taken again) into ``out_dir``, each whole or not at all, and
+    each row that ran well into ``rows/<fingerprint>.json``, to be taken again
+    (:func:`run_scorecard` ``reuse_dir``)."""
     import csv
 
     from orchestrator.files import write_atomic, write_text_atomic
@@ -526,7 +720,13 @@ def write_scorecard(card: Scorecard, out_dir: str | os.PathLike) -> dict[str, Pa
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    rows = [{**r, "levitation": levitation_text(r) if "critical_speed_result" not in r else critical_text(r)} for r in card.rows]
+    best = judge(card)
+    critical = {c.name for c in card.cases if c.bisect}
+    rows = []
+    for r in card.rows:
+        won = [column for (case, column), names in best.items() if case == r["case"] and r["controller"] in names]
+        text = critical_text(r) if r["case"] in critical else levitation_text(r)
+        rows.append({**r, "levitation": text, "best_in": ", ".join(won)})
     columns = list(CSV_FIRST)
     for row in rows:
         columns += [k for k in row if k not in columns]
@@ -541,6 +741,10 @@ def write_scorecard(card: Scorecard, out_dir: str | os.PathLike) -> dict[str, Pa
         "png": out / "scorecard.png",
         "json": out / "scorecard.json",
     }
+    for row in card.rows:
+        if row.get("status") != "error" and row.get("fingerprint"):
+            stored = {k: v for k, v in row.items() if k not in ROW_KEYS}
+            write_atomic(out / ROWS_DIR / f"{row['fingerprint']}.json", (json.dumps(stored, indent=1) + "\n").encode())
     write_text_atomic(paths["csv"], text.getvalue())
     write_text_atomic(paths["md"], markdown(card))
     write_figure(figure(card), paths["png"])
@@ -550,6 +754,7 @@ def write_scorecard(card: Scorecard, out_dir: str | os.PathLike) -> dict[str, Pa
         "workers": card.workers,
         "wall_time_s": card.wall_time_s,
         "suite_run_time_s": card.suite_run_time_s,
+        "reused": [{"controller": name, "case": case} for name, case in card.reused],
     }
     write_atomic(paths["json"], (json.dumps(info, indent=2) + "\n").encode())
     return paths
