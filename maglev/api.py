@@ -300,10 +300,11 @@ def stability(
     ``out`` as for :func:`sweep` (``stability.csv``, ``stability.json``, the runs)."""
     import pandas as pd
 
-    from orchestrator.sweep import run_stability
+    from orchestrator.sweep import run_stability, stability_cases
 
     definition = _sweep_of(path, None, None, None)
     name = _engine(engine or definition.engine, {})
+    stability_cases(definition, name, Path(out or "."))  # every case valid before its folder is made
     with _study_folder(out, "maglev-stability-", workers, scheduler) as (folder, executor):
         rows = run_stability(definition, folder, engine=name, executor=executor, progress=_progress(progress))
     frame = pd.DataFrame.from_records([{k: v for k, v in r.items() if k != "evaluated"} for r in rows])
@@ -359,9 +360,14 @@ def export_ssp(
     the archive goes) or ``"python"`` (the pythonfmu FMUs: they need this project's Python).
 
     The FMUs are checked as strictly as for a run (readable FMI 2.0 co-simulation FMUs with
-    every connected variable); ``stop_time_s`` (default the scenario's duration) and
-    ``step_s`` (default its macro step) must be times > 0.
+    every connected variable; a user's controller FMU as ``maglev controller check`` does);
+    ``stop_time_s`` (default the scenario's duration) and ``step_s`` (default its macro step)
+    must be times > 0. A user's controller FMU that does not run the start values it is given
+    (a compiled one, a pythonfmu class) gets an ``orchestrator.ssp.IgnoredStartValues``
+    warning naming the hosts that apply the archive's parameter bindings and those that run
+    the FMU's own defaults.
     """
+    from orchestrator.controllers.choice import require_usable
     from orchestrator.master import CoSimulation
     from orchestrator.ssp import export_ssp as write_ssp
     from orchestrator.system import system_for_scenario
@@ -372,6 +378,7 @@ def export_ssp(
             isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0
         ):
             raise ScenarioError(f"{option} = {value!r}: not allowed; allowed: a time > 0 s")
+    require_usable(scenario)  # a user's controller FMU: the contract, as for a run
     path = prepare_output_file(out)
     system = system_for_scenario(scenario)
     CoSimulation(system).free()  # loads and checks every FMU and connection, as a run does
@@ -386,7 +393,9 @@ def build_controller(script: PathLike, out_dir: PathLike | None = None, files: l
     ``BuiltController`` (``.path``, ``.class_name``, ``.notes``); ``files``: modules or folders
     the script imports, shipped in the FMU's resources. docs/own_controller.md."""
     from orchestrator.controllers.build import build_controller as build
+    from orchestrator.controllers.build import require_script
 
+    require_script(script)  # before its folder is made: a refused build leaves none
     if out_dir is not None:
         prepare_output_dir(out_dir, "out")
     return build(script, out_dir, files)
@@ -408,21 +417,35 @@ def scorecard(
     out: PathLike | None = None,
     workers: int | None = None,
     builtin: tuple[str, ...] = ("utm01", "pid"),
+    cases: list[str] | tuple[str, ...] | None = None,
     progress: bool | None = None,
 ):
-    """UTM-01, the PID (``builtin``) and each controller FMU of ``fmus`` on the scorecard's
-    suite of cases (``maglev scorecard``; orchestrator/controllers/scorecard.py); returns the
-    table of ``scorecard.csv`` (pandas, one row per controller and case) and, with ``out``,
-    writes ``scorecard.csv``, ``scorecard.md``, ``scorecard.png`` and ``scorecard.json`` there.
-    ``workers``: processes (default all cores)."""
-    from orchestrator.controllers.scorecard import run_scorecard, write_scorecard
+    """Our controllers ``builtin`` (UTM-01 and the PID; ``()``: none) and each controller FMU of
+    ``fmus`` on the scorecard's suite of cases (``cases``: the names of some of them; default
+    all) (``maglev scorecard``; orchestrator/controllers/scorecard.py); returns the table of
+    ``scorecard.csv`` (pandas, one row per controller and case) and, with ``out``, writes
+    ``scorecard.csv``, ``scorecard.md`` (with the verdict: who is best at what),
+    ``scorecard.png`` and ``scorecard.json`` there, taking again the rows of earlier runs in
+    ``out`` whose fingerprint is the same (the case, the controller FMU's content, the code).
+    ``workers``: processes (default all cores). Every FMU is checked before ``out`` is made."""
+    from orchestrator.controllers.scorecard import CASES, contenders, run_scorecard, write_scorecard
 
-    folder = prepare_output_dir(out, "out") if out is not None else None
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
         raise ScenarioError(f"workers = {workers!r}: not allowed; allowed: a whole number >= 1")
-    card = run_scorecard(list(fmus), builtin=tuple(builtin), workers=workers, progress=_progress(progress))
+    known = {c.name: c for c in CASES}
+    unknown = [name for name in cases or () if name not in known]
+    if unknown:
+        raise ScenarioError(f"cases {unknown}: unknown; allowed: {list(known)}")
+    suite = tuple(known[name] for name in cases) if cases else None
+    contenders(list(fmus), tuple(builtin))  # every FMU usable before anything is made
+    folder = prepare_output_dir(out, "out") if out is not None else None
+    card = run_scorecard(
+        list(fmus), builtin=tuple(builtin), workers=workers, cases=suite, progress=_progress(progress), reuse_dir=folder
+    )
     if folder is not None:
         write_scorecard(card, folder)
     frame = card.frame()
-    frame.attrs.update(wall_time_s=card.wall_time_s, workers=card.workers, suite_run_time_s=card.suite_run_time_s)
+    frame.attrs.update(
+        wall_time_s=card.wall_time_s, workers=card.workers, suite_run_time_s=card.suite_run_time_s, reused=len(card.reused)
+    )
     return frame

@@ -4,12 +4,13 @@ Python API (:mod:`maglev`, the same path as scripts and notebooks) and says what
 Exit codes: 0 ok, 1 unexpected error (or an FMU that failed during the run), 2 bad input
 (scenario, option, FMU interface, a path that cannot be written), 3 the run diverged (a
 magnet touched the rail or the state became non-finite), 130 interrupted (Ctrl-C; a run
-keeps and writes what it computed, marked as interrupted).
+keeps and writes what it computed, marked as interrupted), 143 the same for SIGTERM.
 """
 
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from pathlib import Path
 from typing import Any
@@ -20,6 +21,7 @@ from orchestrator.results import EXIT_BAD_INPUT, EXIT_DIVERGED, EXIT_ERROR, EXIT
 from orchestrator.scenario import COSIM_SCHEMES, DEFAULT_SCENARIO_FILE, FMU_KINDS, SCENARIOS_DIR, Scenario, ScenarioError
 
 EXIT_INTERRUPTED = 130  # 128 + SIGINT, as shells report it
+EXIT_TERMINATED = 143  # 128 + SIGTERM
 DEFAULT_SCENARIO = DEFAULT_SCENARIO_FILE  # found wherever the current folder is
 DEFAULT_STABILITY_FILE = SCENARIOS_DIR / "sweeps" / "stability.toml"
 
@@ -51,7 +53,12 @@ def _progress(args: argparse.Namespace) -> bool | None:
 
 
 def _exit_code(status: str) -> int:
-    return {"ok": EXIT_OK, "diverged": EXIT_DIVERGED, "interrupted": EXIT_INTERRUPTED}.get(status, EXIT_ERROR)
+    """0 ok, 3 diverged, 130 interrupted by Ctrl-C (143 by SIGTERM), else 1."""
+    from orchestrator.interrupt import exit_code_of, stop_signal
+
+    if status == "interrupted":
+        return exit_code_of(stop_signal())
+    return {"ok": EXIT_OK, "diverged": EXIT_DIVERGED}.get(status, EXIT_ERROR)
 
 
 def _note_compilation() -> None:
@@ -89,7 +96,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     summary = result.save(out, parquet=args.parquet)
     _print_summary(summary, out, args.parquet)
     if result.interrupted:
-        print(f"maglev: interrupted at t = {result.time[-1]:.3f} s; the results so far are in {out}/", file=sys.stderr)
+        from orchestrator.interrupt import stop_signal
+
+        by = " by SIGTERM" if stop_signal() == signal.SIGTERM else ""
+        print(f"maglev: interrupted{by} at t = {result.time[-1]:.3f} s; the results so far are in {out}/", file=sys.stderr)
     return _exit_code(result.status)
 
 
@@ -152,7 +162,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         worst = max((v for v in check["largest_difference_rel_peak"].values() if v is not None), default=0.0)
         print(
             f"  the reference against the same at {check['macro_step_s'] * 1e3:g} ms: within {100 * worst:.3f} % "
-            "(its own error is about a third of that: second order in the macro step)"
+            "(its own error is about as large: the coupling error is first order in the macro step)"
         )
     print(f"  wall time: {ref.wall_time_s:.1f} s reference ({ref.engine}), {other.wall_time_s:.1f} s {other.engine}")
     print(f"  results in {out}/ (compare.png, compare.json)")
@@ -162,26 +172,48 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 # --- sweeps and stability ---------------------------------------------------------------------
-def _sweep_out(args: argparse.Namespace, name: str) -> Path:
+def _sweep_out(args: argparse.Namespace, definition: Any, stability: bool = False) -> Path:
+    """The study's folder, made (and checked to be writable) once every run of it is valid: a
+    refused study leaves no folder."""
     from orchestrator.files import prepare_output_dir
+    from orchestrator.sweep import expand_runs, stability_cases
 
-    return prepare_output_dir(Path(args.out) if args.out else Path("results") / "sweeps" / name)
+    engine = _api().api._engine(args.engine or definition.engine, {})
+    out = Path(args.out) if args.out else Path("results") / "sweeps" / definition.name
+    if stability:
+        stability_cases(definition, engine, out)
+    else:
+        expand_runs(definition, engine)
+    return prepare_output_dir(out)
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     from orchestrator.sweep import load_sweep
 
     definition = load_sweep(args.sweep)
-    out = _sweep_out(args, definition.name)
-    table = _api().sweep(
-        definition,
-        out=out,
-        engine=args.engine,
-        workers=args.workers,
-        scheduler=args.scheduler,
-        parquet=args.parquet,
-        progress=not args.quiet,
-    )
+    out = _sweep_out(args, definition)
+    if definition.bisect:
+        print(f"maglev: note: {args.sweep}: [bisect] is for maglev stability; maglev sweep runs the grid only", file=sys.stderr)
+    try:
+        table = _api().sweep(
+            definition,
+            out=out,
+            engine=args.engine,
+            workers=args.workers,
+            scheduler=args.scheduler,
+            parquet=args.parquet,
+            progress=not args.quiet,
+        )
+    except KeyboardInterrupt:
+        print(
+            f"maglev: sweep {definition.name} interrupted; the runs done are in {out}/ (sweep.csv): running it again resumes",
+            file=sys.stderr,
+        )
+        raise
+    if args.quiet:  # the progress bar and its last line are off: still say where the results are
+        counts = ", ".join(f"{n} {status}" for status, n in table["status"].value_counts().items())
+        files = "sweep.csv, sweep.parquet" if args.parquet else "sweep.csv"
+        print(f"sweep {definition.name}: {len(table)} runs ({counts}); results in {out}/ ({files}, runs/)")
     return EXIT_ERROR if (table["status"] == "error").any() else EXIT_OK
 
 
@@ -190,7 +222,7 @@ def cmd_stability(args: argparse.Namespace) -> int:
     from orchestrator.sweep.stability import describe_case, describe_scan, parse_bisect
 
     definition = load_sweep(args.sweep)
-    out = _sweep_out(args, definition.name)
+    out = _sweep_out(args, definition, stability=True)
     print(f"maglev: stability {definition.name}: {describe_scan(definition)}", file=sys.stderr)
     table = _api().stability(
         definition, out=out, engine=args.engine, workers=args.workers, scheduler=args.scheduler, progress=not args.quiet
@@ -198,6 +230,8 @@ def cmd_stability(args: argparse.Namespace) -> int:
     key = parse_bisect(definition.bisect).key
     for case_id, row in table.iterrows():
         print(f"  {case_id}: {describe_case(row.to_dict(), key)}")
+    if args.quiet:
+        print(f"  results in {out}/ (stability.csv, stability.json, runs/)")
     return EXIT_ERROR if (table["result"] == "error").any() else EXIT_OK
 
 
@@ -220,12 +254,20 @@ def cmd_build(args: argparse.Namespace) -> int:
 
 def cmd_export_ssp(args: argparse.Namespace) -> int:
     """Write the archive and say what is in it."""
+    import warnings
     import zipfile
     from xml.etree import ElementTree as ET
 
-    from orchestrator.ssp import NS
+    from orchestrator.ssp import NS, IgnoredStartValues
 
-    path = _api().export_ssp(args.scenario, args.out, stop_time_s=args.stop_time, fmus=args.fmus)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", IgnoredStartValues)
+        path = _api().export_ssp(args.scenario, args.out, stop_time_s=args.stop_time, fmus=args.fmus)
+    for w in caught:  # ours as the command line's lines; any other as Python shows it
+        if issubclass(w.category, IgnoredStartValues):
+            print(f"maglev: warning: {w.message}", file=sys.stderr)
+        else:
+            warnings.showwarning(w.message, w.category, w.filename, w.lineno)
     with zipfile.ZipFile(path) as zf:
         root = ET.fromstring(zf.read("SystemStructure.ssd"))
         names = zf.namelist()
@@ -264,27 +306,29 @@ def _parameter_values(items: list[str] | None) -> dict[str, Any]:
 def cmd_controller_check(args: argparse.Namespace) -> int:
     import json
 
+    from orchestrator.files import prepare_output_file, write_text_atomic
+
+    json_path = prepare_output_file(args.json, "--json") if args.json else None  # before the check's 25 s, not after
     report = _api().check_controller(args.fmu, _parameter_values(args.parameter))
     print(report.text())
-    if args.json:
-        from orchestrator.files import prepare_output_file, write_text_atomic
-
-        write_text_atomic(prepare_output_file(args.json, "--json"), json.dumps(report.to_dict(), indent=2, default=str) + "\n")
+    if json_path is not None:
+        write_text_atomic(json_path, json.dumps(report.to_dict(), indent=2, default=str) + "\n")
     return report.exit_code
 
 
 def cmd_scorecard(args: argparse.Namespace) -> int:
     from orchestrator.controllers.scorecard import critical_text, levitation_text
-    from orchestrator.files import prepare_output_dir
 
-    out = prepare_output_dir(Path(args.out))
-    print(f"maglev: scorecard of UTM-01, the PID{''.join(f', {Path(f).name}' for f in args.fmus)} -> {out}/", file=sys.stderr)
-    table = _api().scorecard(args.fmus, out=out, workers=args.workers, progress=not args.quiet)
+    out = Path(args.out)  # made by the API once every controller FMU is valid: a refused scorecard leaves none
+    table = _api().scorecard(
+        args.fmus, out=out, workers=args.workers, builtin=tuple(args.builtin), cases=args.cases, progress=not args.quiet
+    )
     for _, row in table.iterrows():
         row = {k: (None if v != v else v) for k, v in row.to_dict().items()}  # NaN -> None
         what = critical_text(row) if row.get("critical_speed_result") else levitation_text(row)
         print(f"  {row['controller']:26s} {row['case']:22s} {what}")
-    took = f"{table.attrs['wall_time_s']:.1f} s on {table.attrs['workers']} workers"
+    reused = f", {table.attrs['reused']} rows taken again from {out}/" if table.attrs["reused"] else ""
+    took = f"{table.attrs['wall_time_s']:.1f} s on {table.attrs['workers']} workers{reused}"
     print(f"  {took}; results in {out}/ (scorecard.csv, scorecard.md, scorecard.png, scorecard.json)")
     return EXIT_ERROR if (table["status"] == "error").any() else EXIT_OK
 
@@ -397,8 +441,21 @@ def build_parser() -> argparse.ArgumentParser:
     ccheck.add_argument("--json", metavar="FILE", help="also write the report as JSON")
     ccheck.set_defaults(func=cmd_controller_check)
 
+    from orchestrator.controllers.scorecard import BUILTIN, CASES
+
     score = sub.add_parser("scorecard", help="UTM-01, the PID and your controller FMUs on a fixed suite of cases")
     score.add_argument("fmus", nargs="*", metavar="FMU", help="controller FMUs to score beside UTM-01 and the PID")
+    score.add_argument(
+        "--builtin",
+        nargs="*",
+        choices=list(BUILTIN),
+        default=list(BUILTIN),
+        metavar="NAME",
+        help=f"our controllers to score beside the FMUs: {', '.join(BUILTIN)} (default both; --builtin alone: none)",
+    )
+    score.add_argument(
+        "--cases", nargs="+", choices=[c.name for c in CASES], metavar="CASE", help="only these cases (default all six)"
+    )
     score.add_argument("--out", default="results/scorecard", help="output folder (default results/scorecard)")
     score.add_argument(
         "--workers", type=_whole_number_at_least_1, help="parallel worker processes (default: all cores; 1 = in this process)"
@@ -420,20 +477,36 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _os_error_text(exc: OSError) -> str:
+    """What went wrong with a file, naming it: a WriteError says it all (the file, its folder,
+    what was kept); another OSError as ``path: reason``."""
+    from orchestrator.files import WriteError
+
+    if isinstance(exc, WriteError):
+        return str(exc)
+    reason = exc.strerror or str(exc)
+    return f"{exc.filename}: {reason}" if exc.filename else reason
+
+
 def main(argv: list[str] | None = None) -> int:
+    from orchestrator.interrupt import Terminated, terminate_as_interrupt
+
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return args.func(args)
+        with terminate_as_interrupt():  # SIGTERM (kill, systemd, Slurm, Docker) is handled as Ctrl-C is
+            return args.func(args)
     except ScenarioError as exc:
         print(f"maglev: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except Terminated:
+        print("maglev: terminated (SIGTERM)", file=sys.stderr)
+        return EXIT_TERMINATED
     except KeyboardInterrupt:
         print("maglev: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
     except OSError as exc:  # a file that cannot be read or written: say which, no traceback
-        where = f" {exc.filename!s}" if exc.filename else ""
-        print(f"maglev: error:{where}: {exc.strerror or exc}", file=sys.stderr)
+        print(f"maglev: error: {_os_error_text(exc)}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except RuntimeError as exc:  # an FMU that failed during the run (FmuFailure), an invalid FMU build
         print(f"maglev: error: {exc}", file=sys.stderr)

@@ -10,8 +10,8 @@ from typing import Any
 
 import numpy as np
 
-from orchestrator.files import write_text_atomic
-from orchestrator.results import RunResult, plot_timeseries
+from orchestrator.files import replace_files
+from orchestrator.results import RunResult, figure_png_bytes, timeseries_figure
 
 # response -> channel of RunResult.channels
 COMPARED = {
@@ -108,11 +108,10 @@ class Comparison:
 
     def save(self, out_dir: Path | str) -> dict[str, Any]:
         """Write ``compare.png`` and, last, ``compare.json`` into ``out_dir``; returns the report."""
-        out_dir = Path(out_dir)
-        out_dir.mkdir(parents=True, exist_ok=True)
         report = self.report
-        plot_timeseries([self.reference, self.other], out_dir / "compare.png", labels=[self.reference_label, self.other_label])
-        write_text_atomic(out_dir / "compare.json", json.dumps(report, indent=2) + "\n")
+        figure = timeseries_figure([self.reference, self.other], labels=[self.reference_label, self.other_label])
+        files = {"compare.png": figure_png_bytes(figure), "compare.json": (json.dumps(report, indent=2) + "\n").encode()}
+        replace_files(Path(out_dir), files)  # one comparison in the folder, never the plot of another beside it
         return report
 
     def __repr__(self) -> str:

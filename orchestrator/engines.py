@@ -40,12 +40,22 @@ def resolve(engine: str | None) -> str:
 def check(scenario: Scenario, engine: str) -> None:
     """Refuse what ``engine`` cannot do or would ignore: a monolithic engine runs the equations
     of UTM-01 and the PID only (a user's controller FMU is refused, saying what to run
-    instead) and has no use for the controller FMU's own parameters (``rate_outputs``)."""
+    instead) and has no use for the controller FMU's own parameters (``rate_outputs``); the
+    co-simulation refuses a user's controller FMU it cannot run or would run wrongly, in the
+    words of ``maglev controller check``; a run whose time series would not fit in memory is
+    refused before it allocates."""
+    from orchestrator.results import require_memory
+
+    require_memory(scenario, engine)
     if engine.startswith("monolithic"):
         from orchestrator.controllers.choice import require_equations, require_no_fmu_only_parameters
 
         require_equations(scenario, engine)
         require_no_fmu_only_parameters(scenario, engine)
+    elif engine == "cosim":
+        from orchestrator.controllers.choice import require_usable
+
+        require_usable(scenario)
 
 
 def run(scenario: Scenario, engine: str | None = None, progress: bool | None = None) -> RunResult:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import io
 import json
 import math
+import os
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -19,8 +20,8 @@ import numpy as np
 from fmus.guideway import maglev_guideway_model as gw
 from fmus.vehicle.maglev_vehicle_model import VehicleParams
 from orchestrator.coupled import Sample
-from orchestrator.files import parquet_bytes, write_atomic, write_text_atomic
-from orchestrator.scenario import Scenario
+from orchestrator.files import parquet_bytes, replace_files, write_atomic
+from orchestrator.scenario import Scenario, ScenarioError
 
 # channel name -> width (1 = scalar per sample)
 CHANNELS: dict[str, int] = {
@@ -41,6 +42,63 @@ EXIT_OK = 0
 EXIT_ERROR = 1
 EXIT_BAD_INPUT = 2
 EXIT_DIVERGED = 3
+
+
+# --- memory: a run whose time series would not fit is refused before it allocates ------------
+# bytes per output sample of a run and its files (the recorder, the channels, the CSV table and
+# text, the plot): 1.7 KB measured (ru_maxrss of a monolithic run of 2 km against one of 8 km,
+# written with RunResult.save), with a margin
+MEMORY_PER_SAMPLE_B = 3000
+
+
+def output_samples(scenario: Scenario, engine: str) -> int:
+    """How many samples a run of ``scenario`` with ``engine`` records (one per macro step of
+    the co-simulation, one per time step of the monolithic engines, and the first)."""
+    if engine == "cosim":
+        return scenario.steps_of(scenario.values["cosim"]["macro_step_s"]) + 1
+    return scenario.n_steps + 2
+
+
+def available_memory_bytes() -> int | None:
+    """The memory this machine can give a run now (Linux: MemAvailable), or None if unknown."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (AttributeError, OSError, ValueError):
+        return None
+
+
+def bytes_text(n: float) -> str:
+    """``27e15`` -> ``'24 PiB'``: a size as a user reads it."""
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB", "PiB"):
+        if n < 1024 or unit == "PiB":
+            return f"{n:.3g} {unit}"
+        n /= 1024
+    return f"{n:.3g} PiB"
+
+
+def require_memory(scenario: Scenario, engine: str) -> None:
+    """A ScenarioError, before anything is allocated, if the time series of the run would
+    not fit in the memory available here (saying how much it needs and what to change)."""
+    samples = output_samples(scenario, engine)
+    needed = samples * MEMORY_PER_SAMPLE_B
+    available = available_memory_bytes()
+    if available is None or needed <= available:
+        return
+    run = scenario.values["run"]
+    section, key = ("cosim", "macro_step_s") if engine == "cosim" else ("run", "time_step_s")
+    raise ScenarioError(
+        f"[run] run_length_m = {run['run_length_m']!r} at speed_kmh = {run['speed_kmh']!r} in steps of [{section}] {key} = "
+        f"{scenario.values[section][key]!r} s: {samples:.3g} samples, which need about {bytes_text(needed)} of memory; "
+        f"{bytes_text(available)} are available here; allowed: a run that fits: a shorter run_length_m, a larger {key} "
+        "or a higher speed"
+    )
 
 
 class Recorder:
@@ -130,8 +188,8 @@ class RunResult:
 
     def save(self, out_dir: Path | str, parquet: bool = False) -> dict[str, Any]:
         """Write what ``maglev run`` writes into ``out_dir`` (``timeseries.csv``,
-        ``timeseries.png``, with ``parquet`` also ``timeseries.parquet``, and ``summary.json``
-        last); returns the summary."""
+        ``timeseries.png``, with ``parquet`` also ``timeseries.parquet``, ``scenario.json``,
+        and ``summary.json`` last); returns the summary."""
         return write_run_outputs(self, Path(out_dir), parquet=parquet)
 
     def __repr__(self) -> str:
@@ -215,7 +273,7 @@ def summarize(result: RunResult) -> dict[str, Any]:
     whole vehicle across that span, fewer than :data:`DAF_MIN_SAMPLES` samples on it, or
     no downward deflection at all.
     """
-    from orchestrator.controllers.choice import label as controller_label
+    from orchestrator.controllers.choice import summary_keys as controller_keys
 
     sc = result.scenario
     n_valid = valid_samples(result)
@@ -226,7 +284,7 @@ def summarize(result: RunResult) -> dict[str, Any]:
         "scenario": sc.name,
         "status": result.status,
         "engine": result.engine,
-        "controller": controller_label(sc),
+        **controller_keys(sc),  # controller, controller_parameters, controller_sha256
         "em_model": sc.em_model,
         "speed_kmh": sc.values["run"]["speed_kmh"],
         "z0_mm": vp.nominal_gap_m * 1e3,
@@ -354,22 +412,30 @@ def timeseries_table(result: RunResult) -> tuple[list[str], np.ndarray]:
     return ["time_s", "distance_m"] + [c[0] for c in cols], np.column_stack(table)
 
 
-def write_timeseries_csv(result: RunResult, path: Path) -> None:
+def timeseries_csv_bytes(result: RunResult) -> bytes:
+    """``timeseries.csv``: a header line of :func:`timeseries_table`'s names, one row per sample."""
     names, table = timeseries_table(result)
     text = io.StringIO()
     np.savetxt(text, table, delimiter=",", header=",".join(names), comments="", fmt="%.8g")
-    write_text_atomic(path, text.getvalue())
+    return text.getvalue().encode()
 
 
-def write_timeseries_parquet(result: RunResult, path: Path) -> None:
+def timeseries_parquet_bytes(result: RunResult) -> bytes:
     """``timeseries.parquet``: the columns of the CSV (full precision), with the units and
     the summary in the file's metadata (key ``maglev``)."""
     frame = result.to_dataframe().reset_index()
-    write_atomic(path, parquet_bytes(frame, {"units": timeseries_units(), "summary": result.summary}))
+    return parquet_bytes(frame, {"units": timeseries_units(), "summary": result.summary})
 
 
-def write_summary(summary: dict[str, Any], path: Path) -> None:
-    write_text_atomic(path, json.dumps(summary, indent=2) + "\n")
+def summary_bytes(summary: dict[str, Any]) -> bytes:
+    return (json.dumps(summary, indent=2) + "\n").encode()
+
+
+def scenario_bytes(scenario: Scenario) -> bytes:
+    """``scenario.json``: what ran, as a sweep's run folder has it (name, base folder, every
+    value, defaults included); ``Scenario.from_dict(values, name, base_dir)`` makes it again."""
+    record = {"name": scenario.name, "base_dir": str(scenario.base_dir), "values": scenario.to_dict()}
+    return (json.dumps(record, indent=2, default=str) + "\n").encode()
 
 
 FIGURE_SIZE = (12, 9)
@@ -400,7 +466,10 @@ def draw_timeseries(fig: Any, results: list[RunResult], labels: list[str] | None
     for ax in axes[-1]:
         ax.set_xlabel("distance travelled [m]")
     sc = results[0].scenario
-    title = f"{sc.name}: {sc.values['run']['speed_kmh']:g} km/h, profile {sc.profile_name}"
+    from orchestrator.controllers.choice import title_with_parameters
+
+    controllers = ", ".join(dict.fromkeys(title_with_parameters(r.scenario) for r in results))
+    title = f"{sc.name}: {sc.values['run']['speed_kmh']:g} km/h, profile {sc.profile_name}, controller {controllers}"
     stopped = [
         f"{lab} diverged at {r.divergence.distance_m:.1f} m" if r.divergence else f"{lab} interrupted at {r.distance[-1]:.1f} m"
         for r, lab in zip(results, labels)
@@ -422,11 +491,15 @@ def timeseries_figure(results: list[RunResult], labels: list[str] | None = None)
     return fig
 
 
-def write_figure(fig: Any, path: Path, dpi: int = 110) -> None:
-    """Save a matplotlib figure as PNG via a temporary file and a rename."""
+def figure_png_bytes(fig: Any, dpi: int = 110) -> bytes:
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=dpi)
-    write_atomic(path, buffer.getvalue())
+    return buffer.getvalue()
+
+
+def write_figure(fig: Any, path: Path, dpi: int = 110) -> None:
+    """Save a matplotlib figure as PNG via a temporary file and a rename."""
+    write_atomic(path, figure_png_bytes(fig, dpi))
 
 
 def plot_timeseries(results: list[RunResult], path: Path, labels: list[str] | None = None) -> None:
@@ -434,15 +507,21 @@ def plot_timeseries(results: list[RunResult], path: Path, labels: list[str] | No
     write_figure(timeseries_figure(results, labels), path)
 
 
+# what `maglev run` writes into its folder; summary.json last: it marks the set as complete
+RUN_FILES = ("timeseries.csv", "timeseries.parquet", "timeseries.png", "scenario.json", "summary.json")
+
+
 def write_run_outputs(result: RunResult, out_dir: Path, parquet: bool = False) -> dict[str, Any]:
-    """Write timeseries.csv, (timeseries.parquet,) timeseries.png and, last, summary.json
-    into ``out_dir``, each whole or not at all: a summary.json beside them means they are
-    complete."""
-    out_dir.mkdir(parents=True, exist_ok=True)
+    """Write timeseries.csv, (timeseries.parquet,) timeseries.png, scenario.json and, last,
+    summary.json into ``out_dir`` as one set (:func:`~orchestrator.files.replace_files`): whatever stops
+    it, the folder holds this run complete, or the run it held before untouched; a file of
+    an earlier run that this one does not write (its ``timeseries.parquet``) is removed."""
     summary = result.summary
-    write_timeseries_csv(result, out_dir / "timeseries.csv")
+    files = {"timeseries.csv": timeseries_csv_bytes(result)}
     if parquet:
-        write_timeseries_parquet(result, out_dir / "timeseries.parquet")
-    plot_timeseries([result], out_dir / "timeseries.png")
-    write_summary(summary, out_dir / "summary.json")
+        files["timeseries.parquet"] = timeseries_parquet_bytes(result)
+    files["timeseries.png"] = figure_png_bytes(timeseries_figure([result]))
+    files["scenario.json"] = scenario_bytes(result.scenario)
+    files["summary.json"] = summary_bytes(summary)
+    replace_files(out_dir, files, remove=RUN_FILES)
     return summary

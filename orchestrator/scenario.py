@@ -36,6 +36,8 @@ COSIM_SCHEMES = ("gauss-seidel", "jacobi", "jacobi-plain")  # coupling schemes o
 FMU_KINDS = ("auto", "native", "python")
 NOMINAL_I0_PER_Z0 = 15.56 / 8.0  # A/mm: the paper keeps i0 proportional to z0 (Sec. 3.2)
 MAX_SPEED_KMH = 1000.0  # far beyond any maglev (the record is 603 km/h); the paper's studies end at 700
+MAX_RUN_LENGTH_M = 100_000.0  # 100 km; a run must also fit in memory (results.require_memory)
+MIN_STEP_S = 1e-6  # [s] the smallest time step and macro step: 1000x finer than the default
 
 # the scenarios shipped with the project (found wherever the user's current folder is)
 SCENARIOS_DIR = Path(__file__).resolve().parents[1] / "scenarios"
@@ -54,10 +56,6 @@ def _positive(v: Any) -> bool:
     return v > 0
 
 
-def _nonneg(v: Any) -> bool:
-    return v >= 0
-
-
 SCHEMA: dict[str, dict[str, tuple[type | tuple[type, ...], Any, Check | None, str]]] = {
     "run": {
         "speed_kmh": (
@@ -66,10 +64,10 @@ SCHEMA: dict[str, dict[str, tuple[type | tuple[type, ...], Any, Check | None, st
             lambda v: 0 < v <= MAX_SPEED_KMH,
             f"a speed in (0, {MAX_SPEED_KMH:g}] km/h (the fastest maglev ran 603 km/h)",
         ),
-        "run_length_m": (float, 750.0, _positive, "a distance > 0 m"),
-        "time_step_s": (float, 0.001, lambda v: 0 < v <= 0.01, "a step in (0, 0.01] s"),
+        "run_length_m": (float, 750.0, lambda v: 0 < v <= MAX_RUN_LENGTH_M, f"a distance in (0, {MAX_RUN_LENGTH_M:g}] m"),
+        "time_step_s": (float, 0.001, lambda v: MIN_STEP_S <= v <= 0.01, f"a step in [{MIN_STEP_S:g}, 0.01] s"),
         "em_model": (str, "nonlinear", lambda v: v in EM_MODELS, f"one of {list(EM_MODELS)}"),
-        "approach_m": (float, 3.0, _nonneg, "a distance >= 0 m from the front magnet to the first span"),
+        "approach_m": (float, 3.0, lambda v: 0 <= v <= 1000, "a distance in [0, 1000] m from the front magnet to the first span"),
         "allow_beyond_guideway": (
             bool,
             False,
@@ -79,14 +77,14 @@ SCHEMA: dict[str, dict[str, tuple[type | tuple[type, ...], Any, Check | None, st
         ),
     },
     "vehicle": {
-        "z0_mm": (float, 8.0, _positive, "a nominal gap > 0 mm"),
+        "z0_mm": (float, 8.0, lambda v: 0 < v <= 100, "a nominal gap in (0, 100] mm"),
         "i0_a": (
             float,
             None,
-            _positive,
-            "a nominal current > 0 A (default: 15.56 A * z0/8 mm, times sqrt(weight / empty weight) with a payload_kg)",
+            lambda v: 0 < v <= 1000,
+            "a nominal current in (0, 1000] A (default: 15.56 A * z0/8 mm, times sqrt(weight / empty weight) with a payload_kg)",
         ),
-        "resistance_ohm": (float, 0.6, _positive, "a resistance > 0 Ohm"),
+        "resistance_ohm": (float, 0.6, lambda v: 0 < v <= 1000, "a resistance in (0, 1000] Ohm"),
         "payload_kg": (
             float,
             0.0,
@@ -101,11 +99,16 @@ SCHEMA: dict[str, dict[str, tuple[type | tuple[type, ...], Any, Check | None, st
             lambda v: v in DEFLECTION_RATIO_TABLE,
             f"one of Table 4: {sorted(DEFLECTION_RATIO_TABLE)}",
         ),
-        "mass_t_per_m": (float, None, _positive, "a mass per length > 0 t/m (instead of deflection_ratio)"),
-        "first_frequency_hz": (float, None, _positive, "a frequency > 0 Hz (instead of deflection_ratio)"),
+        "mass_t_per_m": (
+            float,
+            None,
+            lambda v: 0 < v <= 1000,
+            "a mass per length in (0, 1000] t/m (instead of deflection_ratio)",
+        ),
+        "first_frequency_hz": (float, None, lambda v: 0 < v <= 1000, "a frequency in (0, 1000] Hz (instead of deflection_ratio)"),
         "n_spans": (int, 30, lambda v: 1 <= v <= 10000, "a whole number of spans in 1..10000"),
         "n_modes": (int, 5, lambda v: 1 <= v <= 50, "a whole number of modes in 1..50"),
-        "span_length_m": (float, 25.0, _positive, "a span length > 0 m"),
+        "span_length_m": (float, 25.0, lambda v: 1 <= v <= 1000, "a span length in [1, 1000] m"),
         "damping_ratio": (float, 0.02, lambda v: 0 <= v < 1, "a damping ratio in [0, 1)"),
         "monitor_span": (int, None, _positive, "a span number in 1..n_spans (default: the middle one)"),
         "rigid": (bool, False, None, "true or false"),
@@ -118,11 +121,11 @@ SCHEMA: dict[str, dict[str, tuple[type | tuple[type, ...], Any, Check | None, st
             f"one of {sorted(ROUGHNESS_SCALES)} or 'none'",
         ),
         "file": (str, None, None, "a CSV file with columns x_m and z_r_mm, relative to the scenario (instead of profile)"),
-        "scale": (float, 1.0, _nonneg, "an amplitude factor >= 0"),
-        "fade_in_m": (float, 10.0, _nonneg, "a fade-in length >= 0 m"),
+        "scale": (float, 1.0, lambda v: 0 <= v <= 100, "an amplitude factor in [0, 100]"),
+        "fade_in_m": (float, 10.0, lambda v: 0 <= v <= MAX_RUN_LENGTH_M, f"a fade-in length in [0, {MAX_RUN_LENGTH_M:g}] m"),
     },
     "cosim": {
-        "macro_step_s": (float, 0.001, lambda v: 0 < v <= 0.01, "a macro step in (0, 0.01] s"),
+        "macro_step_s": (float, 0.001, lambda v: MIN_STEP_S <= v <= 0.01, f"a macro step in [{MIN_STEP_S:g}, 0.01] s"),
         "scheme": (str, "gauss-seidel", lambda v: v in COSIM_SCHEMES, f"one of {list(COSIM_SCHEMES)}"),
         "controller_fmu": (
             str,
@@ -353,7 +356,7 @@ class Scenario:
     def vehicle_params(self) -> VehicleParams:
         """The vehicle of Table 3 with this scenario's gap, current, resistance, magnet law and
         payload. A payload adds to the car body's mass and, with the same radius of gyration, to
-        its pitch inertia. The static magnet force F_m0 follows from equilibrium (MODEL.md), and
+        its pitch inertia. The static magnet force F_m0 follows from equilibrium (docs/equations.md), and
         the default i0 grows with the square root of the weight: the same magnets
         (``F = K (i/z)^2`` with K fixed) need that current to carry it at the same gap."""
         v = self.values["vehicle"]

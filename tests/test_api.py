@@ -127,3 +127,58 @@ def test_results_doc_names_every_column_and_key(short_result: maglev.RunResult) 
     assert not keys - documented, f"summary keys not in docs/results.md: {sorted(keys - documented)}"
     for name in columns | keys:  # the unit is in the name (or the quantity has none)
         assert "_dev" in name or not any(word in name for word in ("airgap", "current", "voltage", "sensor_gap")), name
+
+
+# --- a script that sweeps on worker processes ---------------------------------------------------
+UNGUARDED_SCRIPT = """\
+import maglev
+
+print("script started", flush=True)
+base = maglev.Scenario("s", run={"run_length_m": 25.0}, guideway={"n_spans": 3})
+table = maglev.sweep({"run.speed_kmh": [100, 200, 300]}, base=base, engine="monolithic", workers=2)
+"""
+
+
+def test_a_script_that_sweeps_outside_the_main_guard_is_refused_at_once(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    script = tmp_path / "my_sweep.py"
+    script.write_text(UNGUARDED_SCRIPT)
+    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, cwd=tmp_path, timeout=120)
+    assert proc.returncode == 1 and proc.stdout.count("script started") == 1  # not again in every worker
+    assert "BrokenProcessPool" not in proc.stderr and "bootstrapping" not in proc.stderr
+    assert f"ScenarioError: {script}, line 5 (table = maglev.sweep(" in proc.stderr
+    assert 'if __name__ == "__main__":\n        table = maglev.sweep({"run.speed_kmh"' in proc.stderr
+    assert not (tmp_path / "results").exists()
+
+
+@pytest.mark.parametrize(
+    ("source", "refused"),
+    [
+        ("check()\n", True),
+        ("def main():\n    check()\n\nmain()\n", True),
+        ('if __name__ == "__main__":\n    check()\n', False),
+        ("if '__main__' == __name__:\n    x = 1\n    check()\n", False),
+        ('def main():\n    check()\n\nif __name__ == "__main__":\n    main()\n', False),
+    ],
+)
+def test_the_main_guard_is_found_where_the_script_calls(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, source: str, refused: bool
+) -> None:
+    import types
+
+    from orchestrator.sweep.executors import require_main_guard
+
+    path = tmp_path / "script.py"
+    path.write_text(source)
+    module = types.ModuleType("__main__")
+    module.__file__ = str(path)
+    module.check = require_main_guard
+    monkeypatch.setitem(__import__("sys").modules, "__main__", module)
+    code = compile(source, str(path), "exec")
+    if refused:
+        with pytest.raises(maglev.ScenarioError, match=r'outside `if __name__ == "__main__":`'):
+            exec(code, vars(module))
+    else:
+        exec(code, vars(module))

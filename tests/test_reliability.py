@@ -6,9 +6,9 @@ written whole (summary last); OS errors are messages; small things a user notice
 
 from __future__ import annotations
 
-import csv
 import json
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -19,7 +19,7 @@ import pytest
 import maglev
 from orchestrator import engines
 from orchestrator.cli import DEFAULT_SCENARIO, DEFAULT_STABILITY_FILE, build_parser, main
-from orchestrator.results import EXIT_BAD_INPUT, EXIT_DIVERGED, EXIT_OK, RunResult, summarize, timeseries_figure
+from orchestrator.results import EXIT_BAD_INPUT, EXIT_DIVERGED, EXIT_OK, RUN_FILES, RunResult, summarize, timeseries_figure
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -30,11 +30,19 @@ def write(tmp_path: Path, name: str, text: str) -> Path:
     return path
 
 
+def with_sigint_ignored(command: list[str]) -> list[str]:
+    """``command`` started as ``nohup`` or ``&`` in a script start it: with SIGINT ignored
+    (inherited through exec), so that a test passes whatever the shell that runs pytest does."""
+    launcher = "import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_IGN); os.execv(sys.argv[1], sys.argv[1:])"
+    return [sys.executable, "-c", launcher, *command]
+
+
 # --- item 1: Ctrl-C during a run ------------------------------------------------------------------
 # A SIGINT sent from another thread while the run is in its 300th step: it reaches the main
 # thread wherever it is, most often inside the Python code of an FMU (cosim) or a kernel call.
 INTERRUPT_SCRIPT = """
 import os, signal, sys, threading
+signal.signal(signal.SIGINT, signal.default_int_handler)  # as a terminal has it, whatever started this process
 import orchestrator.{module} as target
 original, calls = target.{function}, [0]
 def patched(*args, **kwargs):
@@ -56,7 +64,9 @@ def test_ctrl_c_stops_the_run_and_keeps_what_was_computed(tmp_path: Path, engine
     scenario = write(tmp_path, "long.toml", "[run]\nrun_length_m = 300.0\n[guideway]\nn_spans = 13\n")
     out = tmp_path / "out"
     script = INTERRUPT_SCRIPT.format(module=module, function=function, scenario=str(scenario), engine=engine, out=str(out))
-    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=REPO, timeout=300)
+    proc = subprocess.run(
+        with_sigint_ignored([sys.executable, "-c", script]), capture_output=True, text=True, cwd=REPO, timeout=300
+    )
     assert proc.returncode == 130, proc.stderr
     assert "interrupted" in proc.stderr and "fmi2" not in proc.stderr and "Traceback" not in proc.stderr
     summary = json.loads((out / "summary.json").read_text())
@@ -127,9 +137,9 @@ def test_an_os_error_while_writing_is_a_message_with_exit_2(tmp_path: Path, monk
     scenario = write(tmp_path, "s.toml", "[run]\nrun_length_m = 25.0\n[guideway]\nn_spans = 3\n")
 
     def disk_full(path, data) -> None:
-        raise OSError(28, "No space left on device", str(path))
+        raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr("orchestrator.results.write_text_atomic", lambda path, text: disk_full(path, text))
+    monkeypatch.setattr("orchestrator.files._write_new_file", disk_full)
     assert main(["run", str(scenario), "--engine", "monolithic", "--out", str(tmp_path / "o"), "--quiet"]) == EXIT_BAD_INPUT
     err = capsys.readouterr().err
     assert "No space left on device" in err and "timeseries.csv" in err and "unexpected" not in err
@@ -145,13 +155,11 @@ def test_an_interruption_while_writing_leaves_no_summary_and_no_half_file(
     def ctrl_c(*args, **kwargs) -> None:
         raise KeyboardInterrupt
 
-    monkeypatch.setattr("orchestrator.results.plot_timeseries", ctrl_c)  # after the CSV, before the summary
+    monkeypatch.setattr("orchestrator.results.figure_png_bytes", ctrl_c)  # after the CSV, before the summary
     assert main(["run", str(scenario), "--engine", "monolithic", "--out", str(out), "--quiet"]) == 130
     assert "interrupted" in capsys.readouterr().err
     assert not (out / "summary.json").exists()  # no "ok" beside incomplete files
-    with (out / "timeseries.csv").open() as fh:
-        assert len(list(csv.reader(fh))) == 1 + 301  # complete (written to a temporary name, renamed)
-    assert not [p.name for p in out.iterdir() if p.name.startswith(".")]  # no temporary file left
+    assert not list(out.iterdir())  # nothing of the interrupted writing, no temporary file either
 
 
 def test_sweep_files_are_readable_by_others_under_umask_022(tmp_path: Path) -> None:
@@ -292,3 +300,230 @@ def test_diverged_exit_code_and_summary_from_the_command_line(tmp_path: Path) ->
     out = tmp_path / "div"
     assert main(["run", str(scenario), "--engine", "monolithic", "--em", "linear", "--out", str(out), "--quiet"]) == EXIT_DIVERGED
     assert json.loads((out / "summary.json").read_text())["airgap_dev_min_mm"] == -8.0
+
+
+# --- issue 21: nothing stale, nothing orphaned, nothing silently wrong -----------------------------
+SHORT = "[run]\nrun_length_m = 25.0\n[guideway]\nn_spans = 3\n"
+
+
+@pytest.fixture
+def sigint_raises():
+    """SIGINT raises KeyboardInterrupt in this process (as in a terminal), whatever started pytest."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
+
+def folder_bytes(folder: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir())}
+
+
+def test_an_interrupted_run_into_an_earlier_runs_folder_leaves_that_run_intact(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys
+) -> None:
+    scenario = write(tmp_path, "s.toml", SHORT)
+    out = tmp_path / "o"
+    assert main(["run", str(scenario), "--engine", "monolithic", "--out", str(out), "--quiet"]) == EXIT_OK
+    earlier = folder_bytes(out)
+
+    def ctrl_c(*args, **kwargs) -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr("orchestrator.results.figure_png_bytes", ctrl_c)  # the new CSV is made, then Ctrl-C
+    assert main(["run", str(scenario), "--engine", "monolithic", "--em", "linear", "--out", str(out), "--quiet"]) == 130
+    assert folder_bytes(out) == earlier  # the nonlinear run, whole: no linear CSV beside its summary
+    assert json.loads(earlier["summary.json"])["em_model"] == "nonlinear"
+
+
+def test_a_run_without_parquet_removes_the_parquet_of_the_run_before(tmp_path: Path, capsys) -> None:
+    scenario = write(tmp_path, "s.toml", SHORT)
+    out = tmp_path / "o"
+    assert main(["run", str(scenario), "--engine", "monolithic", "--out", str(out), "--parquet", "--quiet"]) == EXIT_OK
+    assert (out / "timeseries.parquet").is_file()
+    assert main(["run", str(scenario), "--engine", "monolithic", "--em", "linear", "--out", str(out), "--quiet"]) == EXIT_OK
+    assert {p.name for p in out.iterdir()} == set(RUN_FILES) - {"timeseries.parquet"}
+
+
+def test_a_ctrl_c_while_the_files_are_renamed_waits_for_the_last_one(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, sigint_raises, capsys
+) -> None:
+    scenario = write(tmp_path, "s.toml", SHORT)
+    out = tmp_path / "o"
+    assert main(["run", str(scenario), "--engine", "monolithic", "--out", str(out), "--quiet"]) == EXIT_OK
+    real_replace, renamed = os.replace, []
+
+    def replace_with_a_ctrl_c(source, target) -> None:
+        if not renamed:
+            os.kill(os.getpid(), signal.SIGINT)  # arrives between the first and the second rename
+        renamed.append(Path(target).name)
+        real_replace(source, target)
+
+    monkeypatch.setattr(os, "replace", replace_with_a_ctrl_c)
+    assert main(["run", str(scenario), "--engine", "monolithic", "--em", "linear", "--out", str(out), "--quiet"]) == 130
+    monkeypatch.undo()
+    assert set(renamed) == set(RUN_FILES) - {"timeseries.parquet"} and renamed[-1] == "summary.json"  # all, the summary last
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["em_model"] == "linear" and summary["status"] == "ok"  # the new run, whole
+    rows = np.loadtxt(out / "timeseries.csv", delimiter=",", skiprows=1)
+    assert rows[-1, 0] == pytest.approx(summary["sim_time_s"])
+
+
+SIGTERM_SCRIPT = """
+import os, signal, sys, threading
+import orchestrator.monolithic as target
+original, calls = target._rk4_step, [0]
+def patched(*args, **kwargs):
+    calls[0] += 1
+    if calls[0] == 300:
+        threading.Timer(0.0, os.kill, (os.getpid(), signal.SIGTERM)).start()
+    return original(*args, **kwargs)
+target._rk4_step = patched
+from orchestrator.cli import main
+sys.exit(main(["run", {scenario!r}, "--engine", "monolithic", "--out", {out!r}, "--quiet"]))
+"""
+
+
+def test_sigterm_stops_a_run_as_ctrl_c_does_with_exit_143(tmp_path: Path) -> None:
+    scenario = write(tmp_path, "long.toml", "[run]\nrun_length_m = 300.0\n[guideway]\nn_spans = 13\n")
+    out = tmp_path / "out"
+    script = SIGTERM_SCRIPT.format(scenario=str(scenario), out=str(out))
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=REPO, timeout=300)
+    assert proc.returncode == 143, proc.stderr
+    assert "interrupted by SIGTERM" in proc.stderr and "Traceback" not in proc.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    rows = np.loadtxt(out / "timeseries.csv", delimiter=",", skiprows=1)
+    assert summary["status"] == "interrupted" and 250 <= len(rows) < 3601  # what was computed, not the whole run
+
+
+@pytest.mark.parametrize(
+    ("text", "words"),
+    [
+        ("[run]\ntime_step_s = 1e-12\n", ["time_step_s = 1e-12", "[1e-06, 0.01]"]),
+        ("[run]\nrun_length_m = 1e12\nallow_beyond_guideway = true\n", ["run_length_m = 1000000000000.0", "(0, 100000]"]),
+        ("[guideway]\nspan_length_m = 1e300\n", ["span_length_m = 1e+300", "[1, 1000]"]),
+        ("[guideway]\nmass_t_per_m = 10.0\nfirst_frequency_hz = 1e300\n", ["first_frequency_hz = 1e+300", "(0, 1000]"]),
+        ("[irregularity]\nscale = 1e300\n", ["scale = 1e+300", "[0, 100]"]),
+        ("[run]\napproach_m = 1e300\n", ["approach_m = 1e+300", "[0, 1000]"]),
+    ],
+)
+def test_every_value_has_a_range(tmp_path: Path, text: str, words: list[str], no_work, capsys) -> None:
+    scenario = write(tmp_path, "s.toml", text)
+    assert main(["run", str(scenario), "--engine", "monolithic", "--out", str(tmp_path / "o")]) == EXIT_BAD_INPUT
+    err = capsys.readouterr().err
+    assert all(w in err for w in words) and "unexpected" not in err, err
+
+
+def test_a_run_that_would_not_fit_in_memory_is_refused_before_it_allocates(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, no_work, capsys
+) -> None:
+    from orchestrator import results
+
+    monkeypatch.setattr(results, "available_memory_bytes", lambda: 2**30)  # a machine with 1 GiB free
+    scenario = write(tmp_path, "s.toml", "[run]\nrun_length_m = 100000.0\ntime_step_s = 1e-5\nallow_beyond_guideway = true\n")
+    assert main(["run", str(scenario), "--engine", "monolithic", "--out", str(tmp_path / "o")]) == EXIT_BAD_INPUT
+    err = capsys.readouterr().err
+    samples = round(100000.0 / (300 / 3.6) / 1e-5) + 2
+    assert f"{samples:.3g} samples" in err and f"{results.bytes_text(samples * results.MEMORY_PER_SAMPLE_B)}" in err
+    assert "1 GiB are available" in err and "time_step_s" in err and not (tmp_path / "o").exists()
+
+
+def test_a_full_disk_names_the_file_and_the_folder_and_says_what_was_kept(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys
+) -> None:
+    import errno
+
+    from orchestrator import files
+
+    scenario = write(tmp_path, "s.toml", SHORT)
+    out = tmp_path / "o"
+    assert main(["run", str(scenario), "--engine", "monolithic", "--out", str(out), "--quiet"]) == EXIT_OK
+    earlier = folder_bytes(out)
+    real = files._write_new_file
+
+    def full_at_the_plot(path: Path, data: bytes) -> None:
+        if "timeseries.png" in path.name:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        real(path, data)
+
+    monkeypatch.setattr(files, "_write_new_file", full_at_the_plot)
+    assert main(["run", str(scenario), "--engine", "monolithic", "--em", "linear", "--out", str(out)]) == EXIT_BAD_INPUT
+    err = capsys.readouterr().err
+    assert f"maglev: error: cannot write timeseries.png in {out}/ (No space left on device)" in err
+    assert f"{out}/ holds what it held before" in err and "::" not in err
+    assert folder_bytes(out) == earlier  # the earlier run, whole, and no temporary file
+
+
+def test_an_os_error_without_a_file_name_has_no_double_colon(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys) -> None:
+    def no_space(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(engines, "run", no_space)
+    scenario = write(tmp_path, "s.toml", SHORT)
+    assert main(["run", str(scenario), "--engine", "monolithic", "--out", str(tmp_path / "o"), "--quiet"]) == EXIT_BAD_INPUT
+    assert capsys.readouterr().err.strip().splitlines()[-1] == "maglev: error: No space left on device"
+
+
+def test_controller_check_refuses_an_unwritable_json_before_the_check(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys
+) -> None:
+    def forbidden(*args, **kwargs):
+        raise AssertionError("the check ran before the --json path was checked")
+
+    monkeypatch.setattr("maglev.api.check_controller", forbidden)
+    monkeypatch.setattr("maglev.check_controller", forbidden, raising=False)
+    blocker = write(tmp_path, "a_file", "")
+    assert main(["controller", "check", "any.fmu", "--json", str(blocker / "report.json")]) == EXIT_BAD_INPUT
+    err = capsys.readouterr().err
+    assert "--json" in err and str(blocker) in err and "unexpected" not in err, err
+
+
+def test_sweep_quiet_still_says_where_the_results_are(tmp_path: Path, capsys) -> None:
+    write(tmp_path, "s.toml", SHORT)
+    sweep = write(tmp_path, "sw.toml", 'base = "s.toml"\nengine = "monolithic"\n[grid]\n"run.speed_kmh" = [200, 300]\n')
+    out = tmp_path / "o"
+    assert main(["sweep", str(sweep), "--workers", "1", "--out", str(out), "--quiet"]) == EXIT_OK
+    assert capsys.readouterr().out.strip() == f"sweep sw: 2 runs (2 ok); results in {out}/ (sweep.csv, runs/)"
+
+
+def test_a_second_sweep_into_the_same_folder_is_refused(tmp_path: Path, capsys) -> None:
+    from orchestrator.sweep import folder_lock
+
+    write(tmp_path, "s.toml", SHORT)
+    sweep = write(tmp_path, "sw.toml", 'base = "s.toml"\nengine = "monolithic"\n[grid]\n"run.speed_kmh" = [200, 300]\n')
+    stability = write(tmp_path, "st.toml", 'base = "s.toml"\nengine = "monolithic"\n[bisect]\nlow = 100\nhigh = 300\n')
+    out = tmp_path / "o"
+    with folder_lock(out):  # a sweep of another process writes there
+        for command in (["sweep", str(sweep)], ["stability", str(stability)]):
+            assert main([*command, "--workers", "1", "--out", str(out), "--quiet"]) == EXIT_BAD_INPUT
+            err = capsys.readouterr().err
+            assert f"another maglev sweep or stability (process {os.getpid()}) is writing there" in err, err
+    assert not (out / "runs").exists() and not (out / "sweep.csv").exists()
+
+
+def test_stability_quiet_still_says_where_the_results_are(tmp_path: Path, capsys) -> None:
+    write(tmp_path, "s.toml", SHORT)
+    study = write(
+        tmp_path,
+        "st.toml",
+        'base = "s.toml"\nengine = "monolithic"\n[bisect]\nlow = 200\nhigh = 300\nscan_step = 100\ntolerance = 100\n',
+    )
+    out = tmp_path / "o"
+    assert main(["stability", str(study), "--workers", "1", "--out", str(out), "--quiet"]) == EXIT_OK
+    assert capsys.readouterr().out.strip().splitlines()[-1] == f"  results in {out}/ (stability.csv, stability.json, runs/)"
+
+
+def test_an_interrupted_comparison_leaves_the_earlier_one_whole(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    scenario = maglev.Scenario("c", run={"run_length_m": 10.0}, guideway={"n_spans": 1})
+    linear = maglev.run(scenario, engine="monolithic", em_model="linear", progress=False)
+    nonlinear = maglev.run(scenario, engine="monolithic", progress=False)
+    out = tmp_path / "cmp"
+    maglev.compare(linear, nonlinear, labels=("linear", "nonlinear")).save(out)
+    earlier = folder_bytes(out)
+
+    def ctrl_c(*args, **kwargs) -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr("orchestrator.compare.figure_png_bytes", ctrl_c)
+    with pytest.raises(KeyboardInterrupt):
+        maglev.compare(nonlinear, linear, labels=("nonlinear", "linear")).save(out)
+    assert folder_bytes(out) == earlier

@@ -48,7 +48,7 @@ def test_every_shipped_scenario_loads(path: Path) -> None:
         ),
         ({"run": {"speed_kmh": -5}}, ["speed_kmh", "-5"]),
         ({"run": {"speed_kmh": "fast"}}, ["speed_kmh", "'fast'", "number"]),
-        ({"vehicle": {"z0_mm": 0}}, ["z0_mm", "0", "> 0"]),
+        ({"vehicle": {"z0_mm": 0}}, ["z0_mm", "0", "(0, 100] mm"]),
         ({"vehicle": {"z0_mm": -8.0}}, ["z0_mm", "-8.0"]),
         ({"run": {"sped_kmh": 300}}, ["sped_kmh", "unknown key", "speed_kmh"]),
         ({"vehicel": {}}, ["vehicel", "unknown section"]),

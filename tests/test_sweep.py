@@ -4,7 +4,14 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
 from concurrent.futures import Future
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
 import pytest
@@ -251,3 +258,255 @@ def test_allow_beyond_guideway_at_its_default_leaves_the_fingerprint_as_before()
     assert spec.fingerprint == dataclasses.replace(spec, scenario_values=without).fingerprint
     allowed = make_spec(base, {"run.speed_kmh": 300.0, "run.allow_beyond_guideway": True}, ENGINE, False)
     assert allowed.fingerprint != spec.fingerprint
+
+
+# --- issue 21: workers that end with their parent, lost workers, long ids, empty grids ----------
+def child_pids(pid: int) -> set[int]:
+    """The processes whose parent is ``pid`` (Linux /proc)."""
+    children = set()
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            children.add(int(stat.parent.name))
+    return children
+
+
+def alive(pids: set[int]) -> set[int]:
+    return {p for p in pids if Path(f"/proc/{p}").exists() and "Z" not in Path(f"/proc/{p}/stat").read_text().split()[2]}
+
+
+def wait_until_gone(pids: set[int], timeout_s: float) -> set[int]:
+    deadline = time.monotonic() + timeout_s
+    while alive(pids) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    return alive(pids)
+
+
+# a parent with a pool of 2 workers, each in a 120 s task: it prints "ready" once both run theirs
+POOL_PARENT = """
+import sys, time
+from orchestrator.interrupt import Terminated, terminate_as_interrupt
+from orchestrator.sweep.executors import WorkerPool, execute_runs
+pool = WorkerPool(2)
+def report_when_started():
+    for _ in range(2):
+        pool._started_tasks.get()  # each worker says so when it starts a task
+    print("ready", flush=True)
+import threading
+threading.Thread(target=report_when_started, daemon=True).start()
+try:
+    with terminate_as_interrupt():
+        execute_runs([120.0, 120.0], pool, lambda item, outcome: None, task=time.sleep, cost=lambda item: 0.0)
+except Terminated:
+    sys.exit(143)
+"""
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc to find the workers")
+@pytest.mark.parametrize("how", [signal.SIGKILL, signal.SIGTERM])
+def test_pool_workers_end_with_their_parent_however_it_ends(how: signal.Signals) -> None:
+    parent = subprocess.Popen([sys.executable, "-c", POOL_PARENT], stdout=subprocess.PIPE, text=True, cwd=REPO)
+    try:
+        assert parent.stdout.readline().strip() == "ready"
+        children = child_pids(parent.pid)  # the two workers and multiprocessing's resource tracker
+        assert len(children) == 3
+        started = time.monotonic()
+        parent.send_signal(how)
+        assert parent.wait(timeout=60) == (143 if how == signal.SIGTERM else -signal.SIGKILL)
+        assert wait_until_gone(children, timeout_s=20.0) == set()  # not the 120 s of their tasks
+        assert time.monotonic() - started < 30.0
+    finally:
+        parent.kill()
+        parent.wait()
+
+
+@dataclasses.dataclass(frozen=True)
+class PoolItem:
+    run_id: str
+    marker: str  # "slow" creates this file once it runs; "dies" waits for it, then kills its worker
+    order: int
+
+
+def sleep_or_die(item: PoolItem) -> str:
+    """A task for the pool tests: "quick" returns, "slow" sleeps, "dies" ends its worker."""
+    if item.run_id == "slow":
+        Path(item.marker).touch()
+        time.sleep(60.0)
+    elif item.run_id == "dies":
+        deadline = time.monotonic() + 60.0
+        while not Path(item.marker).exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        os.kill(os.getpid(), signal.SIGKILL)
+    return item.run_id
+
+
+def test_a_lost_worker_names_its_run_and_the_runs_lost_with_it(tmp_path: Path) -> None:
+    from orchestrator.sweep import WorkerLost, WorkerPool, execute_runs
+
+    marker = str(tmp_path / "slow-started")
+    items = [PoolItem("quick", marker, 3), PoolItem("dies", marker, 2), PoolItem("slow", marker, 1)]
+    done: list[str] = []
+    pool = WorkerPool(2)
+    started = time.monotonic()
+    try:
+        with pytest.raises(WorkerLost) as lost:
+            execute_runs(items, pool, lambda item, outcome: done.append(outcome), task=sleep_or_die, cost=lambda i: i.order)
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+    assert done == ["quick"] and lost.value.lost == ["dies", "slow"]
+    assert re.fullmatch(
+        r"a worker process ended abruptly \(pid \d+, killed by SIGKILL: by hand, or by the system when memory ran out\) "
+        r"while running dies; the pool stopped with it, and slow \(in the other workers\) was lost too",
+        str(lost.value),
+    ), str(lost.value)
+    assert time.monotonic() - started < 50.0  # "slow" was stopped, not waited for
+
+
+class BrokenAfter(SerialExecutor):
+    """Runs ``n`` tasks, then hands back the futures of a pool that broke."""
+
+    def __init__(self, n: int) -> None:
+        self.left = n
+
+    def submit(self, fn, /, *args, **kwargs) -> Future:
+        if self.left == 0:
+            future: Future = Future()
+            future.set_exception(BrokenProcessPool("A process in the process pool was terminated abruptly"))
+            return future
+        self.left -= 1
+        return super().submit(fn, *args, **kwargs)
+
+
+def test_a_sweep_that_lost_a_worker_says_what_is_kept_and_that_a_rerun_resumes(tmp_path: Path) -> None:
+    from orchestrator.sweep import WorkerLost
+
+    sweep = load(small_sweep({"run.em_model": ["linear", "nonlinear"], "run.speed_kmh": [250, 300]}), tmp_path)
+    out = tmp_path / "out"
+    with pytest.raises(WorkerLost) as lost:
+        run_sweep(sweep, out, ENGINE, executor=BrokenAfter(2), progress=False)
+    assert str(lost.value) == (
+        f"sweep small: a worker process ended abruptly; the pool stopped; the 2 runs done are kept in {out}/ (runs/, "
+        "sweep.csv): running the sweep again resumes with the 2 others"
+    )
+    assert sorted(r["status"] for r in read_csv(out / "sweep.csv")) == ["missing", "missing", "ok", "ok"]
+
+
+def test_long_run_ids_are_shortened_before_any_work_and_still_resume(tmp_path: Path) -> None:
+    profile = REPO / "fmus" / "guideway" / "profiles" / "kimm02_synthetic.csv"
+    names = []
+    for letter in "ab":  # two profiles, each at a path far longer than a file name may be
+        name = f"{letter * 200}/{'p' * 200}.csv"
+        (tmp_path / name).parent.mkdir()
+        (tmp_path / name).write_bytes(profile.read_bytes())
+        names.append(name)
+    data = small_sweep({"irregularity.file": names})
+    data["scenario"]["irregularity"] = {"profile": None}
+    sweep = load(data, tmp_path)
+    specs = expand_runs(sweep, ENGINE)
+    ids = [s.run_id for s in specs]
+    assert ids[0].startswith("file-aaaa") and ids[1].startswith("file-bbbb") and all(len(i) <= 120 for i in ids)
+    out = tmp_path / "out"
+    run_sweep(sweep, out, ENGINE, executor=SerialExecutor(), progress=False)
+    assert sorted(r["status"] for r in read_csv(out / "sweep.csv")) == ["ok", "ok"]
+    before = summary_mtimes(out)
+    run_sweep(sweep, out, ENGINE, executor=SerialExecutor(), progress=False)
+    assert summary_mtimes(out) == before and set(before) == set(ids)  # the same ids: nothing ran again
+
+
+@pytest.mark.parametrize("grid", [{}, None])
+def test_a_sweep_with_nothing_to_vary_is_refused(tmp_path: Path, grid: dict | None) -> None:
+    data = small_sweep(grid or {})
+    if grid is None:
+        del data["grid"]
+    with pytest.raises(ScenarioError, match=r"no \[grid\] or \[zip\] keys, nothing to vary.*maglev run"):
+        expand_runs(load(data, tmp_path), ENGINE)
+
+
+def test_stability_says_when_the_key_on_the_grid_is_the_default_one(tmp_path: Path) -> None:
+    from orchestrator.sweep import stability_cases
+
+    sweep = load(small_sweep({"run.speed_kmh": [100, 200]}), tmp_path, name="st")
+    with pytest.raises(ScenarioError, match=r"key = 'run.speed_kmh' \(the default key: st gives no \[bisect\] key\) is also"):
+        stability_cases(sweep, ENGINE, tmp_path)
+    explicit = load(small_sweep({"run.speed_kmh": [100, 200]}, bisect={"key": "run.speed_kmh"}), tmp_path, name="st")
+    with pytest.raises(ScenarioError) as info:
+        stability_cases(explicit, ENGINE, tmp_path)
+    assert "default" not in str(info.value)
+
+
+@pytest.mark.parametrize(
+    ("bisect", "words"),
+    [
+        ({"key": 5}, ["[bisect] key = 5", "'section.key' string"]),
+        ({"high": float("inf")}, ["high = inf", "finite number"]),
+        ({"low": 1.0, "high": 1e300}, ["a scan of", "at most 1000"]),
+        ({"tolerance": 1e-9}, ["tolerance = 1e-09", "more than 20 halvings"]),
+        ({"high": 5000.0}, ["speed_kmh = 5000.0"]),  # the end of the scan is checked before any run
+    ],
+)
+def test_bad_bisect_tables_are_refused_naming_the_key(tmp_path: Path, bisect: dict, words: list[str]) -> None:
+    from orchestrator.sweep import stability_cases
+
+    sweep = load(small_sweep({"vehicle.z0_mm": [8.0]}, bisect=bisect), tmp_path)
+    with pytest.raises(ScenarioError) as info:
+        stability_cases(sweep, ENGINE, tmp_path)
+    assert all(w in str(info.value) for w in words), str(info.value)
+
+
+def test_a_fine_bisection_ends_and_keeps_its_bracket() -> None:
+    """A tolerance below the 3 decimals of the middle values: more decimals, the bisection ends."""
+
+    def fake_run(spec):
+        return {"status": "diverged" if spec.parameters["irregularity.scale"] >= 1.23456 else "ok"}
+
+    base = Scenario.from_dict({"run": dict(SHORT_RUN), "guideway": dict(SHORT_GUIDEWAY)})
+    settings = BisectSettings("irregularity.scale", 0.5, 2.0, 0.5, 1e-4)
+    row = first_divergence(StabilityCase("c", {}, base.to_dict(), "s", str(REPO), ENGINE, settings, ""), run=fake_run)
+    assert row["result"] == "diverges" and row["last_stable"] < 1.23456 <= row["first_diverged"]
+    assert row["first_diverged"] - row["last_stable"] <= 1e-4
+
+
+def test_a_full_disk_during_a_sweep_names_the_file_and_says_a_rerun_resumes(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import errno
+
+    from orchestrator import files
+
+    sweep = load(small_sweep({"run.speed_kmh": [250, 300]}), tmp_path)
+    out = tmp_path / "out"
+    real, written = files._write_new_file, []
+
+    def full_after_the_first_run(path: Path, data: bytes) -> None:
+        if "summary.json" in path.name and written:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        real(path, data)
+        written.extend(["summary"] if "summary.json" in path.name else [])
+
+    monkeypatch.setattr(files, "_write_new_file", full_after_the_first_run)
+    with pytest.raises(files.WriteError) as full:
+        run_sweep(sweep, out, ENGINE, executor=SerialExecutor(), progress=False)
+    second = out / "runs" / "speed_kmh-300"  # the slower, costlier run goes first
+    assert str(full.value) == (
+        f"cannot write summary.json in {second}/ (No space left on device); nothing of the new files was put in: "
+        f"{second}/ holds what it held before; runs done before: 1, kept in {out}/runs/; running the sweep again resumes"
+    )
+    monkeypatch.undo()  # space again: the rerun does the one run that is missing
+    run_sweep(sweep, out, ENGINE, executor=SerialExecutor(), progress=False)
+    assert sorted(r["status"] for r in read_csv(out / "sweep.csv")) == ["ok", "ok"]
+
+
+def test_a_run_whose_paths_would_be_too_long_is_refused_before_any_run(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from orchestrator.sweep import store
+
+    out = tmp_path / "out"
+    limits = {"PC_NAME_MAX": 255, "PC_PATH_MAX": len(str(out.resolve())) + 40}  # a file system with short paths
+    monkeypatch.setattr(store.os, "pathconf", lambda path, name: limits[name])
+    monkeypatch.setattr(engines, "run", lambda *a, **k: pytest.fail("a run started"))
+    sweep = load(small_sweep({"run.speed_kmh": [250, 300]}), tmp_path)
+    with pytest.raises(ScenarioError, match=r"the files of run speed_kmh-250 would have paths of \d+ bytes; this file system"):
+        run_sweep(sweep, out, ENGINE, executor=SerialExecutor(), progress=False)
+    assert not (out / "runs").exists()

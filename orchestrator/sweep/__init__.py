@@ -59,7 +59,15 @@ from orchestrator.sweep.definition import (
     sweep_from_dict,
     sweep_from_grid,
 )
-from orchestrator.sweep.executors import DaskExecutor, SerialExecutor, default_workers, execute_runs, make_executor
+from orchestrator.sweep.executors import (
+    DaskExecutor,
+    SerialExecutor,
+    WorkerLost,
+    WorkerPool,
+    default_workers,
+    execute_runs,
+    make_executor,
+)
 from orchestrator.sweep.runner import execute_run, run_sweep
 from orchestrator.sweep.stability import (
     BisectSettings,
@@ -71,11 +79,13 @@ from orchestrator.sweep.stability import (
     stability_cases,
 )
 from orchestrator.sweep.store import (
+    LOCK_FILE,
     RUNS_DIR,
     SCENARIO_FILE,
     SUMMARY_FILE,
     TIMESERIES_FILE,
     csv_columns,
+    folder_lock,
     is_done,
     known_values,
     load_run_result,
@@ -109,6 +119,8 @@ __all__ = [
     "sweep_from_grid",
     "DaskExecutor",
     "SerialExecutor",
+    "WorkerLost",
+    "WorkerPool",
     "default_workers",
     "execute_runs",
     "make_executor",
@@ -121,11 +133,13 @@ __all__ = [
     "parse_bisect",
     "run_stability",
     "stability_cases",
+    "LOCK_FILE",
     "RUNS_DIR",
     "SCENARIO_FILE",
     "SUMMARY_FILE",
     "TIMESERIES_FILE",
     "csv_columns",
+    "folder_lock",
     "is_done",
     "known_values",
     "load_run_result",

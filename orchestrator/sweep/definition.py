@@ -62,28 +62,36 @@ class RunSpec:
     def fingerprint(self) -> str:
         """Hash of what determines the result: the scenario values, engine, kept outputs
         (not the keys of :data:`NOT_IN_FINGERPRINT` at their default, which were added later
-        with a default that changes nothing: adding them kept earlier results valid)."""
+        with a default that changes nothing: adding them kept earlier results valid), and the
+        content of the controller FMU that runs (:func:`~orchestrator.controllers.choice.content_id`:
+        a user's FMU rebuilt with another default gain and the same GUID is another controller)."""
+        content = self.controller_content
+        return self._hash([] if content is None else [content])
+
+    @property
+    def controller_content(self) -> str | None:
+        """The content of the run's controller FMU (None: the monolithic engines, or no such file)."""
+        from orchestrator.controllers.choice import content_id
+
+        given = self.scenario_values.get("cosim", {}).get("controller_fmu")
+        return content_id(given, Path(self.base_dir), self.engine)
+
+    def accepts(self, stored_fingerprint: str | None) -> bool:
+        """True if a stored result with ``stored_fingerprint`` is this run's. A co-simulation of
+        UTM-01 or the PID stored before fingerprints held the FMU's content (the same hash
+        without it) is kept: its FMU is ours, built from the project's sources."""
+        if stored_fingerprint == self.fingerprint:
+            return True
+        content = self.controller_content
+        return content is not None and content.startswith("sources:") and stored_fingerprint == self._hash([])
+
+    def _hash(self, extra: list[str]) -> str:
         values = {s: dict(t) if isinstance(t, dict) else t for s, t in self.scenario_values.items()}
         for (section, key), default in NOT_IN_FINGERPRINT.items():
             if values.get(section, {}).get(key, default) == default:
                 values.get(section, {}).pop(key, None)
-        identity = [values, self.engine, self.keep_timeseries]
-        guid = self._controller_guid()
-        if guid is not None:  # a user's controller FMU: a rebuilt one is another controller
-            identity.append(guid)
-        text = json.dumps(identity, sort_keys=True, default=str)
+        text = json.dumps([values, self.engine, self.keep_timeseries, *extra], sort_keys=True, default=str)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
-
-    def _controller_guid(self) -> str | None:
-        """The GUID of the user's controller FMU the run names (None: UTM-01, the PID, or no
-        such file)."""
-        from orchestrator.controllers.choice import CONTROLLER_FMU_NAMES, fmu_guid
-
-        given = self.scenario_values.get("cosim", {}).get("controller_fmu")
-        if given is None or given in CONTROLLER_FMU_NAMES:
-            return None
-        path = Path(given) if Path(given).is_absolute() else Path(self.base_dir) / given
-        return fmu_guid(path) if path.is_file() else None
 
     def scenario(self) -> Scenario:
         return Scenario.from_dict(self.scenario_values, name=self.scenario_name, base_dir=Path(self.base_dir))
@@ -215,10 +223,23 @@ def format_value(value: Any) -> str:
     return str(value)
 
 
+MAX_RUN_ID_CHARS = 120  # a run id is a folder name (at most 255 bytes on most file systems), with room to spare
+
+
+def short_id(run_id: str) -> str:
+    """``run_id`` as it is, or, longer than :data:`MAX_RUN_ID_CHARS`, its start and a hash of
+    the whole (the same id always gives the same short one, so a sweep still resumes)."""
+    if len(run_id) <= MAX_RUN_ID_CHARS:
+        return run_id
+    digest = hashlib.sha256(run_id.encode()).hexdigest()[:12]
+    return f"{run_id[: MAX_RUN_ID_CHARS - len(digest) - 2]}__{digest}"
+
+
 def run_id_of(parameters: dict[str, Any]) -> str:
-    """A readable, file-safe run id: ``speed_kmh-300__em_model-linear``."""
+    """A readable, file-safe run id: ``speed_kmh-300__em_model-linear`` (shortened, with a
+    hash, when it would be too long a folder name: :func:`short_id`)."""
     text = "__".join(f"{key.split('.')[-1]}-{format_value(v)}" for key, v in parameters.items()) or "base"
-    return re.sub(r"[^A-Za-z0-9._=-]", "_", text)
+    return short_id(re.sub(r"[^A-Za-z0-9._=-]", "_", text))
 
 
 def grid_points(axes: Iterable[Axis]) -> Iterator[dict[str, Any]]:
@@ -273,8 +294,14 @@ def refuse_unused_keys(name: str, keys: list[str], engine: str) -> None:
 
 
 def expand_runs(sweep: Sweep, engine: str) -> list[RunSpec]:
-    """All runs of ``sweep`` with ``engine``, each validated. A monolithic engine refuses a
-    grid over a co-simulation setting (every run would be the same)."""
+    """All runs of ``sweep`` with ``engine``, each validated. A sweep without axes is refused
+    (one run of the base is ``maglev run``), and so is a grid over a co-simulation setting
+    for a monolithic engine (every run would be the same)."""
+    if not sweep.axes:
+        raise ScenarioError(
+            f"sweep {sweep.name!r}: no [grid] or [zip] keys, nothing to vary (it would be one run of the base scenario); "
+            "allowed: at least one 'section.key' = [values] in [grid], e.g. \"run.speed_kmh\" = [100, 200] (one run: maglev run)"
+        )
     refuse_unused_keys(sweep.name, sweep.parameter_keys, engine)
     specs = [make_spec(sweep.base, p, engine, sweep.keep_timeseries) for p in grid_points(sweep.axes)]
     ids = [s.run_id for s in specs]

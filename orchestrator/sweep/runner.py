@@ -2,18 +2,21 @@
 
 from __future__ import annotations
 
+import sys
 import time
 import traceback
 from concurrent.futures import Executor
 from pathlib import Path
 from typing import Any
 
-from orchestrator.files import write_atomic
+from orchestrator.files import WriteError, write_atomic
 from orchestrator.sweep.definition import RunSpec, Sweep, expand_runs
-from orchestrator.sweep.executors import execute_runs, make_executor
+from orchestrator.sweep.executors import WorkerLost, execute_runs, make_executor
 from orchestrator.sweep.store import (
+    folder_lock,
     is_done,
     json_bytes,
+    require_run_paths,
     sweep_manifest,
     sweep_rows,
     write_run_result,
@@ -74,32 +77,52 @@ def run_sweep(
     engine = engines.resolve(engine or sweep.engine)
     out_dir = Path(out_dir)
     specs = expand_runs(sweep, engine) if specs is None else specs
-    write_atomic(out_dir / "sweep.json", json_bytes(sweep_manifest(sweep, engine, specs)))
-    pending = [s for s in specs if not is_done(out_dir, s)]
-    own_executor = executor is None
-    executor = executor or make_executor()
-    started = time.perf_counter()
-    counts = {"ok": 0, "diverged": 0, "error": 0}
-    bar = _progress_bar(len(pending), f"sweep {sweep.name}", progress)
+    with folder_lock(out_dir):  # a second sweep into the same folder is refused, not run twice
+        require_run_paths(out_dir, [s.run_id for s in specs])
+        write_atomic(out_dir / "sweep.json", json_bytes(sweep_manifest(sweep, engine, specs)))
+        pending = [s for s in specs if not is_done(out_dir, s)]
+        own_executor = executor is None
+        executor = executor or make_executor()
+        started = time.perf_counter()
+        counts = {"ok": 0, "diverged": 0, "error": 0}
+        bar = _progress_bar(len(pending), f"sweep {sweep.name}", progress)
 
-    def finished(spec: RunSpec, outcome: dict[str, Any]) -> None:
-        summary = write_run_result(out_dir, spec, outcome)
-        status = summary.get("status", "error")
-        counts[status] = counts.get(status, 0) + 1
-        bar.set_postfix(counts, refresh=False)
-        bar.update(1)
+        def finished(spec: RunSpec, outcome: dict[str, Any]) -> None:
+            summary = write_run_result(out_dir, spec, outcome)
+            status = summary.get("status", "error")
+            counts[status] = counts.get(status, 0) + 1
+            bar.set_postfix(counts, refresh=False)
+            bar.update(1)
 
-    try:
-        if pending:
-            execute_runs(pending, executor, finished, task=execute_run)
-    finally:
-        bar.close()
-        if own_executor:
-            executor.shutdown(wait=True, cancel_futures=True)
-        table = sweep_rows(out_dir, specs, sweep.parameter_keys)
-        write_sweep_csv(out_dir, table)
-        if parquet:
-            write_sweep_parquet(out_dir, table, sweep.parameter_keys)
+        try:
+            if pending:
+                execute_runs(pending, executor, finished, task=execute_run)
+        except WriteError as exc:  # a full disk: say what is kept
+            done = len(specs) - len(pending) + sum(counts.values())
+            kept = f"runs done before: {done}, kept in {out_dir}/runs/; running the sweep again resumes"
+            raise exc.with_note(kept) from None
+        except WorkerLost as exc:
+            done = len(specs) - len(pending) + sum(counts.values())
+            kept = (
+                f"the {done} runs done are kept in {out_dir}/ (runs/, sweep.csv): running the sweep again resumes with the "
+                f"{len(specs) - done} others"
+                if done
+                else f"no run was done yet: running the sweep again runs all {len(specs)}"
+            )
+            raise WorkerLost(f"sweep {sweep.name}: {exc}; {kept}", exc.lost) from None
+        finally:
+            bar.close()
+            if own_executor:
+                executor.shutdown(wait=True, cancel_futures=True)
+            table = sweep_rows(out_dir, specs, sweep.parameter_keys)
+            ending = sys.exc_info()[1]  # what stops the sweep, if anything (an interruption, a full disk, a lost worker)
+            try:
+                write_sweep_csv(out_dir, table)
+                if parquet:
+                    write_sweep_parquet(out_dir, table, sweep.parameter_keys)
+            except WriteError:
+                if ending is None:
+                    raise  # else the first error is the one to tell (sweep.csv stays as it was)
     if progress:
         skipped = len(specs) - len(pending)
         done = ", ".join(f"{n} {status}" for status, n in counts.items())

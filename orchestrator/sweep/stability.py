@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import io
+import math
 import time
 from collections.abc import Callable
 from concurrent.futures import Executor
@@ -17,10 +18,29 @@ import numpy as np
 
 from orchestrator.files import write_atomic
 from orchestrator.scenario import Scenario, ScenarioError
-from orchestrator.sweep.definition import RunSpec, Sweep, grid_points, make_spec, refuse_unused_keys, run_id_of, split_key
-from orchestrator.sweep.executors import execute_runs, make_executor
+from orchestrator.sweep.definition import (
+    MAX_RUN_ID_CHARS,
+    RunSpec,
+    Sweep,
+    grid_points,
+    make_spec,
+    refuse_unused_keys,
+    run_id_of,
+    short_id,
+    split_key,
+)
+from orchestrator.sweep.executors import WorkerLost, execute_runs, make_executor
 from orchestrator.sweep.runner import _progress_bar, execute_run
-from orchestrator.sweep.store import csv_columns, is_done, json_bytes, read_summary, sweep_manifest, write_run_result
+from orchestrator.sweep.store import (
+    csv_columns,
+    folder_lock,
+    is_done,
+    json_bytes,
+    read_summary,
+    require_run_paths,
+    sweep_manifest,
+    write_run_result,
+)
 
 
 @dataclass(frozen=True)
@@ -40,19 +60,45 @@ class BisectSettings:
         return [float(v) for v in values] + [float(self.high)]
 
 
+MAX_SCAN_RUNS = 1000  # values of one scan: (high - low) / scan_step + 1
+MAX_BISECTION_STEPS = 20  # halvings of a scan step down to the tolerance (tolerance >= scan_step / 2**20)
+
+
 def parse_bisect(table: dict[str, Any]) -> BisectSettings:
     """Validate ``[bisect]``; errors name the key and value."""
     allowed = {f.name for f in dataclasses.fields(BisectSettings)}
     for key, value in table.items():
         if key not in allowed:
             raise ScenarioError(f"[bisect] unknown key {key!r} = {value!r}; allowed keys: {sorted(allowed)}")
-        if key != "key" and (isinstance(value, bool) or not isinstance(value, (int, float)) or value <= 0):
-            raise ScenarioError(f"[bisect] {key} = {value!r}: expected a number > 0")
+        if key == "key" and not isinstance(value, str):
+            raise ScenarioError(f"[bisect] key = {value!r}: expected a 'section.key' string, e.g. 'run.speed_kmh'")
+        if key != "key" and (
+            isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0
+        ):
+            raise ScenarioError(f"[bisect] {key} = {value!r}: expected a finite number > 0")
     settings = BisectSettings(**table)
     split_key(settings.key, "[bisect]")
     if settings.low >= settings.high:
         raise ScenarioError(f"[bisect] low = {settings.low!r}, high = {settings.high!r}: allowed: low < high")
+    scan_runs = (settings.high - settings.low) / settings.scan_step + 1
+    if scan_runs > MAX_SCAN_RUNS:
+        raise ScenarioError(
+            f"[bisect] low = {settings.low!r}, high = {settings.high!r}, scan_step = {settings.scan_step!r}: a scan of "
+            f"{scan_runs:.3g} runs per case; allowed: at most {MAX_SCAN_RUNS} (a larger scan_step or a narrower range)"
+        )
+    if settings.tolerance < settings.scan_step / 2**MAX_BISECTION_STEPS:
+        raise ScenarioError(
+            f"[bisect] tolerance = {settings.tolerance!r}: more than {MAX_BISECTION_STEPS} halvings of scan_step = "
+            f"{settings.scan_step!r}; allowed: a tolerance >= {settings.scan_step / 2**MAX_BISECTION_STEPS:.3g}"
+        )
     return settings
+
+
+def bisection_digits(tolerance: float) -> int:
+    """Decimals the middle values of a bisection are rounded to (short run ids): 3, or more for
+    a tolerance below 0.01, so that a value is always at least a tenth of the tolerance away
+    from both ends of its bracket."""
+    return max(3, math.ceil(-math.log10(tolerance)) + 1)
 
 
 def describe_scan(sweep: Sweep) -> str:
@@ -95,9 +141,8 @@ class StabilityCase:
     def spec(self, value: float) -> RunSpec:
         base = Scenario.from_dict(self.base_values, name=self.base_name, base_dir=Path(self.base_dir))
         parameters = {**self.parameters, self.settings.key: value}
-        return make_spec(
-            base, parameters, self.engine, False, run_id=f"{self.case_id}__{self.settings.key.split('.')[-1]}-{value:g}"
-        )
+        run_id = short_id(f"{self.case_id}__{self.settings.key.split('.')[-1]}-{value:g}")
+        return make_spec(base, parameters, self.engine, False, run_id=run_id)
 
 
 def cached_run(spec: RunSpec, out_dir: Path) -> dict[str, Any]:
@@ -137,7 +182,7 @@ def first_divergence(case: StabilityCase, run: Callable[[RunSpec], dict[str, Any
     if last_stable is None:
         return _case_row(case, "diverges at low", None, first_diverged, evaluated)
     while first_diverged - last_stable > settings.tolerance:
-        middle = round(0.5 * (last_stable + first_diverged), 3)
+        middle = round(0.5 * (last_stable + first_diverged), bisection_digits(settings.tolerance))
         state = status(middle)
         if state == "error":
             return _case_row(case, "error", last_stable, middle, evaluated)
@@ -168,11 +213,16 @@ def stability_cases(sweep: Sweep, engine: str, out_dir: Path) -> list[StabilityC
     """One case per grid point of ``sweep`` (its ``[bisect]`` key must not be on the grid)."""
     settings = parse_bisect(sweep.bisect)
     if settings.key in sweep.parameter_keys:
-        raise ScenarioError(f"[bisect] key = {settings.key!r} is also a grid key; it must be only the bisected one")
+        default = "" if "key" in sweep.bisect else f" (the default key: {sweep.name} gives no [bisect] key)"
+        raise ScenarioError(
+            f"[bisect] key = {settings.key!r}{default} is also a grid key; it must be only the bisected one; allowed: "
+            "another [bisect] key, or that key off the grid"
+        )
     refuse_unused_keys(sweep.name, [*sweep.parameter_keys, settings.key], engine)
     cases = []
     for point in grid_points(sweep.axes):
-        make_spec(sweep.base, {**point, settings.key: settings.low}, engine, False)  # validate early
+        for value in (settings.low, settings.high):  # both ends of the scan valid before anything runs
+            make_spec(sweep.base, {**point, settings.key: value}, engine, False)
         cases.append(
             StabilityCase(
                 run_id_of(point),
@@ -211,7 +261,15 @@ def run_stability(
 
     started = time.perf_counter()
     try:
-        execute_runs(cases, executor, finished, task=first_divergence, cost=lambda c: 0.0)
+        with folder_lock(out_dir):  # a second study into the same folder is refused, not run twice
+            require_run_paths(out_dir, ["x" * MAX_RUN_ID_CHARS])  # the longest a run id may be
+            execute_runs(cases, executor, finished, task=first_divergence, cost=lambda c: 0.0)
+    except WorkerLost as exc:
+        raise WorkerLost(
+            f"stability {sweep.name}: {exc}; every run done is kept in {out_dir}/runs/: running the study again "
+            "resumes from them",
+            exc.lost,
+        ) from None
     finally:
         bar.close()
         if own_executor:

@@ -7,19 +7,23 @@ import csv
 import io
 import json
 import math
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from orchestrator.files import parquet_bytes, write_atomic
-from orchestrator.scenario import SCHEMA, Scenario
+from orchestrator.files import parquet_bytes, replace_files, write_atomic
+from orchestrator.scenario import SCHEMA, Scenario, ScenarioError
 from orchestrator.sweep.definition import RunSpec, Sweep
 
 RUNS_DIR = "runs"
 SUMMARY_FILE = "summary.json"
 TIMESERIES_FILE = "timeseries.npz"
 SCENARIO_FILE = "scenario.json"
+ERROR_FILE = "error.json"
 
 
 def json_bytes(obj: Any) -> bytes:
@@ -42,23 +46,69 @@ def run_dir(out_dir: Path, run_id: str) -> Path:
 
 
 def write_run_result(out_dir: Path, spec: RunSpec, outcome: dict[str, Any]) -> dict[str, Any]:
-    """Write one finished run (``summary.json`` last, so it marks the run as done)."""
-    folder = run_dir(out_dir, spec.run_id)
+    """Write one finished run as one set (:func:`~orchestrator.files.replace_files`):
+    ``scenario.json``, ``timeseries.npz`` when kept, then ``summary.json`` (or ``error.json``),
+    which marks the run as done; the files of an earlier run in its folder that this one does
+    not write go."""
     summary = {"run_id": spec.run_id, **outcome["summary"], "parameters": spec.parameters, "fingerprint": spec.fingerprint}
-    write_atomic(
-        folder / SCENARIO_FILE,
-        json_bytes({"name": spec.scenario_name, "base_dir": spec.base_dir, "values": spec.scenario_values}),
-    )
+    files = {SCENARIO_FILE: json_bytes({"name": spec.scenario_name, "base_dir": spec.base_dir, "values": spec.scenario_values})}
     if "time" in outcome:
         buffer = io.BytesIO()
         np.savez_compressed(buffer, time=outcome["time"], **outcome["channels"])
-        write_atomic(folder / TIMESERIES_FILE, buffer.getvalue())
-    if summary.get("status") == "error":
-        write_atomic(folder / "error.json", json_bytes(summary))
-        (folder / SUMMARY_FILE).unlink(missing_ok=True)
-    else:
-        write_atomic(folder / SUMMARY_FILE, json_bytes(summary))
+        files[TIMESERIES_FILE] = buffer.getvalue()
+    files[ERROR_FILE if summary.get("status") == "error" else SUMMARY_FILE] = json_bytes(summary)
+    replace_files(run_dir(out_dir, spec.run_id), files, remove=(TIMESERIES_FILE, SUMMARY_FILE, ERROR_FILE))
     return summary
+
+
+LOCK_FILE = ".maglev.lock"  # in a sweep's folder: held by the process that writes there
+
+
+@contextmanager
+def folder_lock(out_dir: Path) -> Iterator[None]:
+    """Hold ``OUT/.maglev.lock`` within the block: a second sweep or stability study into the
+    same folder is refused at once (a ScenarioError naming the folder and the process that
+    writes there) instead of running every run a second time. The lock is the operating
+    system's (``flock``): it goes with the process however that ends, kill -9 included. Where
+    there is no ``fcntl`` (Windows) there is no lock."""
+    try:
+        import fcntl
+    except ImportError:
+        yield
+        return
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
+    fd = os.open(Path(out_dir) / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o666)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "?"
+            raise ScenarioError(
+                f"--out {str(out_dir)!r}: another maglev sweep or stability (process {holder}) is writing there; "
+                "allowed: wait for it to end (running this again then resumes), or another folder"
+            ) from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
+
+
+def require_run_paths(out_dir: Path, run_ids: list[str]) -> None:
+    """A ScenarioError before any run if the files of a run would have a path (or the run's
+    folder a name) too long for the file system of ``out_dir`` (an existing folder), which
+    would fail only once the run was computed."""
+    try:
+        name_max, path_max = os.pathconf(out_dir, "PC_NAME_MAX"), os.pathconf(out_dir, "PC_PATH_MAX")
+    except (OSError, ValueError, AttributeError):  # not known here (e.g. Windows)
+        return
+    longest = max(run_ids, key=len, default="")
+    probe = Path(out_dir).resolve() / RUNS_DIR / longest / f".{TIMESERIES_FILE}.{2**22}-0123abcd.tmp"  # the longest file
+    if len(longest.encode()) > name_max or len(str(probe).encode()) >= path_max:
+        raise ScenarioError(
+            f"--out {str(out_dir)!r}: the files of run {longest} would have paths of {len(str(probe).encode())} bytes; "
+            f"this file system allows {path_max - 1} ({name_max} per name); allowed: a folder with a shorter path"
+        )
 
 
 def read_summary(out_dir: Path, run_id: str) -> dict[str, Any] | None:
@@ -71,9 +121,9 @@ def read_summary(out_dir: Path, run_id: str) -> dict[str, Any] | None:
 
 
 def is_done(out_dir: Path, spec: RunSpec) -> bool:
-    """True when the run's stored result belongs to this very spec (same fingerprint)."""
+    """True when the run's stored result belongs to this very spec (its fingerprint: :meth:`RunSpec.accepts`)."""
     summary = read_summary(out_dir, spec.run_id)
-    if summary is None or summary.get("fingerprint") != spec.fingerprint:
+    if summary is None or not spec.accepts(summary.get("fingerprint")):
         return False
     return not spec.keep_timeseries or (run_dir(out_dir, spec.run_id) / TIMESERIES_FILE).is_file()
 
@@ -93,7 +143,7 @@ def sweep_rows(out_dir: Path, specs: list[RunSpec], parameter_keys: list[str]) -
     rows = []
     for spec in specs:
         summary = read_summary(out_dir, spec.run_id)
-        if summary is None or summary.get("fingerprint") != spec.fingerprint:
+        if summary is None or not spec.accepts(summary.get("fingerprint")):
             error = _read_error(out_dir, spec.run_id)
             summary = error or {"run_id": spec.run_id, "status": "missing"}
         rows.append({**{k: spec.parameters.get(k) for k in parameter_keys}, **summary})
@@ -138,7 +188,7 @@ def write_sweep_parquet(out_dir: Path, table: tuple[list[str], list[dict[str, An
 
 def _read_error(out_dir: Path, run_id: str) -> dict[str, Any] | None:
     try:
-        return json.loads((run_dir(out_dir, run_id) / "error.json").read_text())
+        return json.loads((run_dir(out_dir, run_id) / ERROR_FILE).read_text())
     except (OSError, ValueError):
         return None
 
