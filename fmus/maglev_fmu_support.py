@@ -319,6 +319,29 @@ def release_stale_classes(module_name: str, keep: int = STALE_RUNS_KEPT) -> int:
 
 # --- pure helpers ------------------------------------------------------------------------------
 DEFAULT_STEP_S = 1e-3  # the DefaultExperiment's step: the step an FMU expects before its first doStep
+# The largest communication step at which the coupled system is measured stable in a generic
+# (Jacobi) master (docs/interface.md, "Measured": stable at 1 ms, the vehicle lost at 2 ms; our
+# Gauss-Seidel still runs at 2 ms). A longer step is warned of once (check_wiring).
+STABLE_STEP_S = 1e-3
+
+
+def step_warning_text(instance: str, step_s: float) -> str:
+    """The warning for a communication step ``step_s`` [s] beyond :data:`STABLE_STEP_S`."""
+    return (
+        f"{instance}: communication step {step_s * 1e3:g} ms: the coupled system is measured stable only up to "
+        "1 ms in a generic (Jacobi) master, which loses the vehicle at 2 ms, and up to 2 ms in maglev's own "
+        "Gauss-Seidel master (docs/interface.md, Measured)"
+    )
+
+
+def rate_warning_text(instance: str, t: float, value: str, rate: str) -> str:
+    """The warning for the input ``value`` that moved at time ``t`` [s] while its rate ``rate`` stayed 0."""
+    return (
+        f"t = {t:.6f} s: {instance}: the input {value} moves while its rate {rate} stays 0: "
+        f"connect {rate} (docs/interface.md, Which connections are required)"
+    )
+
+
 # What a rate output (``*_rate``, ``wdot_*``) is: "secant": the secant over the next step of
 # the FMU's own lookahead (right in any master, a generic one included); "derivative": the
 # time derivative now (cheaper; enough for a master that exchanges at the consistent point
@@ -458,6 +481,8 @@ class MaglevSlave(Fmi2Slave):
     # numpy and pythonfmu (imported with this module): checked at instantiation, so that a host
     # Python without them fails at once, naming them, not at the first step. A subclass adds its own.
     REQUIRED_MODULES: tuple[str, ...] = ()
+    # Input signals whose rate a wiring must connect (check_wiring): signal key -> (input, rate input).
+    RATE_REQUIRED: dict[str, tuple[str, str]] = {}
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(**kwargs)
@@ -482,6 +507,10 @@ class MaglevSlave(Fmi2Slave):
         # signal (value, rate, second rate) -> that signal
         self._signals: dict[str, InputSignal] = {}
         self._signal_of: dict[str, InputSignal] = {}
+        # check_wiring: the signals done with (rate seen or warned of), their first values, the step warned of
+        self._rate_checked: set[str] = set()
+        self._wiring_start: dict[str, np.ndarray] = {}
+        self._step_warned = False
 
     # --- start values shipped in the FMU --------------------------------------------------------
     START_VALUES_FILE = "start_values.json"
@@ -771,6 +800,27 @@ class MaglevSlave(Fmi2Slave):
             # pythonfmu turns any exception into fmi2Fatal; the log lines above say why.
             raise ValueError("; ".join(problems))
         self._out = None
+
+    def check_wiring(self, current_time: float, step_s: float) -> None:
+        """Warn, once per instance each, of a wiring that runs but loses the vehicle or accuracy:
+        a communication step beyond :data:`STABLE_STEP_S`, and an input of :attr:`RATE_REQUIRED`
+        that has moved from its first value while its rates were never anything but 0 (the rate
+        is not connected). Called at the start of ``doStep``; changes nothing else."""
+        if step_s > STABLE_STEP_S * (1 + 1e-9) and not self._step_warned:
+            self._step_warned = True
+            self.log(step_warning_text(self.instance_name, step_s), Fmi2Status.warning)
+        for key, (value, rate) in self.RATE_REQUIRED.items():
+            if key in self._rate_checked:
+                continue
+            signal = self._signals[key]
+            u = self.effective_input(key)
+            start = self._wiring_start.setdefault(key, np.array(u, dtype=float))
+            rates = [self._input_array(signal.rate)] + ([self._input_array(signal.rate2)] if signal.rate2 else [])
+            if any(np.any(r != 0.0) for r in rates):
+                self._rate_checked.add(key)  # connected
+            elif np.any(u != start):
+                self._rate_checked.add(key)
+                self.log(rate_warning_text(self.instance_name, current_time, value, rate), Fmi2Status.warning)
 
     def log_error(self, text: str) -> None:
         """Log ``text`` with status fmi2Error (the only way to say why a call fails)."""

@@ -24,6 +24,7 @@ import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 from xml.etree import ElementTree as ET
 
 import numpy as np
@@ -204,6 +205,92 @@ def test_native_fmu_refuses_bad_parameters_with_the_python_messages(
         logged[kind] = [m for m in messages if "bad parameter" in m]
     print(logged["native"])
     assert logged["native"] and logged["native"] == logged["python"]
+
+
+# --- warnings of a wrong wiring -------------------------------------------------------------------
+# (unit, the input that moves, its rate input, the other required rates: set, so only one is missing)
+WIRING_CASES = [
+    ("vehicle", "w_magnet", "wdot_magnet", ("wdot_sensor",)),
+    ("vehicle", "w_sensor", "wdot_sensor", ("wdot_magnet",)),
+    ("guideway", "force", "force_rate", ()),
+]
+FMI_WARNING = 1
+
+
+class LoggingTwin(Twin):
+    """A Twin that keeps what the FMU logged with its status: (status, message)."""
+
+    def __init__(self, path: Path, parameters: dict, name: str) -> None:
+        self.logged: list[tuple[int, str]] = []
+        super().__init__(path, parameters, name)
+
+    def _callbacks(self) -> Any:
+        from fmpy.fmi2 import fmi2CallbackFunctions, fmi2CallbackLoggerTYPE
+
+        callbacks = fmi2CallbackFunctions()
+        self._logger = fmi2CallbackLoggerTYPE(lambda env, name, status, cat, msg: self.logged.append((status, msg.decode())))
+        callbacks.logger = self._logger
+        return callbacks
+
+    def warnings(self) -> list[str]:
+        return [text for status, text in self.logged if status == FMI_WARNING]
+
+
+def _wrong_wiring_warnings(fmu: Path, unit: str, value: str, rate: str, others: tuple[str, ...], connect_rate: bool) -> list[str]:
+    """What ``unit`` warns of: 20 steps of 1 ms with ``value[1]`` moving (its rate set along,
+    or left at 0), the ``others`` rates connected, then 3 steps of 10 ms."""
+    twin = LoggingTwin(fmu, {"x_car0": 5.0} if unit == "guideway" else {}, unit)
+    refs = {v.name: v.valueReference for v in twin.md.modelVariables}
+    speed = 1e-4 if unit == "vehicle" else 100.0  # m/s, N/s: a slow move (the vehicle stays clear of the rail)
+    try:
+        t = 0.0
+        for h in [1e-3] * 20 + [1e-2] * 3:
+            twin.slave.setReal([refs[f"{value}[1]"]], [speed * t])
+            twin.slave.setReal([refs[f"{other}[1]"] for other in others], [1e-9] * len(others))
+            twin.slave.setReal([refs[f"{rate}[1]"]], [speed if connect_rate else 0.0])
+            twin.do(("step", t, h))
+            t += h
+        return twin.warnings()
+    finally:
+        twin.free()
+
+
+@pytest.mark.parametrize(("unit", "value", "rate", "others"), WIRING_CASES)
+def test_wrong_wiring_is_warned_of_once_by_both_forms(
+    python_fmus: dict[str, Path], native_fmus: dict[str, Path], unit: str, value: str, rate: str, others: tuple[str, ...]
+) -> None:
+    warned = {
+        kind: _wrong_wiring_warnings(fmus[unit], unit, value, rate, others, False)
+        for kind, fmus in (("python", python_fmus), ("native", native_fmus))
+    }
+    print(warned["native"])
+    assert warned["native"] == warned["python"]
+    rate_warnings = [w for w in warned["native"] if f"the input {value} moves while its rate {rate} stays 0" in w]
+    step_warnings = [w for w in warned["native"] if "communication step 10 ms" in w and "stable only up to 1 ms" in w]
+    assert len(rate_warnings) == 1 and rate_warnings[0].startswith("t = 0.001000 s:"), warned
+    assert len(step_warnings) == 1 and len(warned["native"]) == 2, warned
+    for kind, fmus in (("python", python_fmus), ("native", native_fmus)):  # the rate connected: only the step
+        assert _wrong_wiring_warnings(fmus[unit], unit, value, rate, others, True) == step_warnings, kind
+
+
+@pytest.mark.parametrize("kind", ["python", "native"])
+def test_our_master_wires_without_warnings(native_fmus: dict[str, Path], kind: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    from orchestrator.fmu_unit import FmuUnit
+
+    logged: list[tuple[int, str]] = []
+    log = FmuUnit._log
+
+    def keep(self: FmuUnit, env: Any, instance: Any, status: int, category: Any, message: bytes | None) -> None:
+        logged.append((status, (message or b"").decode()))
+        log(self, env, instance, status, category, message)
+
+    monkeypatch.setattr(FmuUnit, "_log", keep)
+    result = maglev.run(SCENARIOS_DIR / "quick_100m.toml", fmus=kind, progress=False)
+    assert result.summary["fmus"] == kind and result.divergence is None
+    assert not [text for status, text in logged if status == FMI_WARNING], logged
+    with_step = maglev.run(SCENARIOS_DIR / "quick_100m.toml", fmus=kind, macro_step_s=2e-3, progress=False)
+    assert with_step.divergence is None  # the warning changes nothing, but it is given (the check can fail)
+    assert any("communication step 2 ms" in text for status, text in logged if status == FMI_WARNING), logged
 
 
 @pytest.mark.parametrize("key", KEYS)

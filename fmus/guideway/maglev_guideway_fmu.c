@@ -467,6 +467,7 @@ void *model_create(Instance *inst) {
     for (size_t i = 0; i < sizeof found / sizeof found[0]; i++) ok &= found[i] != NULL;
     if (ok) {
         m->force_signal = fmu_add_signal(inst, "force", "force_rate", NULL, N_LOADS);
+        fmu_require_rate(inst, m->force_signal, "force", "force_rate"); /* RATE_REQUIRED of the Python */
         ok = m->force_signal >= 0 && fmu_mark_rate_outputs(inst, "wdot_magnet", N_LOADS) == 0 &&
              fmu_mark_rate_outputs(inst, "wdot_magnet_step2", N_LOADS) == 0 &&
              fmu_mark_rate_outputs(inst, "wdot_sensor", N_POINTS) == 0 &&
@@ -538,6 +539,7 @@ memory:
 
 fmi2Status model_do_step(Instance *inst, void *model, double t, double h) {
     Model *m = model;
+    fmu_check_wiring(inst, t, h);
     if (setup(inst, m)) {
         log_problems(inst, m);
         return fmi2Error;

@@ -54,6 +54,7 @@ class MaglevGuideway(support.MaglevSlave):
 
     description = "Simply supported guideway spans (modal superposition) with surface irregularity (docs/equations.md)"
     REQUIRED_MODULES = ("scipy.interpolate",)  # the irregularity's spline (model.Irregularity), made at initialisation
+    RATE_REQUIRED = {"_force": ("force", "force_rate")}  # support.MaglevSlave.check_wiring
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(**kwargs)
@@ -194,6 +195,7 @@ class MaglevGuideway(support.MaglevSlave):
 
     # --- FMI functions ----------------------------------------------------------------------
     def do_step(self, current_time: float, step_size: float) -> bool:
+        self.check_wiring(current_time, step_size)
         force = self.effective_input("_force")
         q, qd = self._advance(self._q, self._qd, current_time, step_size, force, self._force_rate)
         if not (np.all(np.isfinite(q)) and np.all(np.isfinite(qd))):

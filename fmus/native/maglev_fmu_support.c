@@ -305,6 +305,9 @@ int fmu_add_signal(Instance *inst, const char *value, const char *rate, const ch
     s->rate2 = rate2 ? &inst->real[s->rate2_vr] : NULL;
     s->times = calloc((size_t)n, sizeof(double));
     if (!s->times) return -1;
+    s->required_value = s->required_rate = NULL;
+    s->wiring_done = 0;
+    s->wiring_start = NULL;
     s->current_t = NAN;
     for (int i = 0; i < n; i++) {
         s->times[i] = inst->t;
@@ -323,6 +326,54 @@ int fmu_mark_rate_outputs(Instance *inst, const char *name, int n) {
 }
 
 /* --- input signals ---------------------------------------------------------------------------- */
+void fmu_require_rate(Instance *inst, int signal, const char *value, const char *rate) {
+    if (signal < 0 || signal >= inst->n_signals) return;
+    inst->signals[signal].required_value = value;
+    inst->signals[signal].required_rate = rate;
+}
+
+static int any_nonzero(const double *x, int n) {
+    for (int i = 0; x && i < n; i++)
+        if (x[i] != 0.0) return 1;
+    return 0;
+}
+
+void fmu_check_wiring(Instance *inst, double t, double h) {
+    if (h > FMU_STABLE_STEP_S * (1 + 1e-9) && !inst->step_warned) {
+        inst->step_warned = 1;
+        fmu_log(inst, fmi2Warning,
+                "%s: communication step %g ms: the coupled system is measured stable only up to 1 ms in a generic "
+                "(Jacobi) master, which loses the vehicle at 2 ms, and up to 2 ms in maglev's own Gauss-Seidel master "
+                "(docs/interface.md, Measured)",
+                inst->name, h * 1e3);
+    }
+    for (int k = 0; k < inst->n_signals; k++) {
+        Signal *s = &inst->signals[k];
+        if (!s->required_value || s->wiring_done) continue;
+        double *u = malloc((size_t)s->n * sizeof(double));
+        if (!u) return;
+        fmu_effective_input(inst, k, u);
+        if (!s->wiring_start) { /* the first check: these are the values to move from */
+            s->wiring_start = u;
+            u = malloc((size_t)s->n * sizeof(double));
+            if (!u) return;
+            memcpy(u, s->wiring_start, (size_t)s->n * sizeof(double));
+        }
+        int moved = 0;
+        for (int i = 0; i < s->n; i++) moved |= u[i] != s->wiring_start[i];
+        free(u);
+        if (any_nonzero(s->rate, s->n) || any_nonzero(s->rate2, s->n)) {
+            s->wiring_done = 1; /* connected */
+        } else if (moved) {
+            s->wiring_done = 1;
+            fmu_log(inst, fmi2Warning,
+                    "t = %.6f s: %s: the input %s moves while its rate %s stays 0: connect %s (docs/interface.md, "
+                    "Which connections are required)",
+                    t, inst->name, s->required_value, s->required_rate, s->required_rate);
+        }
+    }
+}
+
 void fmu_effective_input(const Instance *inst, int signal, double *out) {
     const Signal *s = &inst->signals[signal];
     const double t = inst->t, h = inst->step_hint;
@@ -568,7 +619,10 @@ static char *resources_path(const char *uri) {
 
 /* --- instance life --------------------------------------------------------------------------------- */
 static void free_signals(Instance *inst) {
-    for (int k = 0; k < inst->n_signals; k++) free(inst->signals[k].times);
+    for (int k = 0; k < inst->n_signals; k++) {
+        free(inst->signals[k].times);
+        free(inst->signals[k].wiring_start);
+    }
     inst->n_signals = 0;
 }
 

@@ -48,6 +48,10 @@ typedef struct {
     double current_t;
     fmi2ValueReference value_vr, rate_vr, rate2_vr; /* first value reference of each array */
     int n;
+    /* fmu_check_wiring (MaglevSlave.check_wiring): the rate must be connected; names for the warning */
+    const char *required_value, *required_rate; /* NULL: not checked */
+    int wiring_done;      /* the rate was seen non-zero, or the warning given */
+    double *wiring_start; /* (n,) the values at the first check, NULL before it */
 } Signal;
 
 typedef enum { STATE_INSTANTIATED, STATE_INITIALIZATION, STATE_STEP, STATE_TERMINATED, STATE_ERROR } InstanceState;
@@ -70,10 +74,14 @@ typedef struct Instance {
     unsigned char *is_rate_output; /* per value reference: an output of model_update_outputs(with_rates = 1) */
     Signal signals[FMU_MAX_SIGNALS];
     int n_signals;
+    int step_warned; /* fmu_check_wiring warned of the communication step */
     void *model;
 } Instance;
 
 #define DEFAULT_STEP_S 1e-3
+/* [s] the largest communication step measured stable in a generic (Jacobi) master (STABLE_STEP_S
+ * of fmus/maglev_fmu_support.py, docs/interface.md "Measured") */
+#define FMU_STABLE_STEP_S 1e-3
 
 /* --- what a model uses ------------------------------------------------------------------- */
 /* The Real variable `name` (n == 0) or the array `name[1]..name[n]` (consecutive value
@@ -91,6 +99,10 @@ int fmu_add_signal(Instance *inst, const char *value, const char *rate, const ch
 /* Mark the outputs `name[1..n]` (n == 0: scalar) as rate outputs: a getReal that reads one asks
  * model_update_outputs for them (with_rates = 1), any other read only for the rest. */
 int fmu_mark_rate_outputs(Instance *inst, const char *name, int n);
+/* The signal's rate must be connected: fmu_check_wiring warns if `value` moves while `rate` stays 0. */
+void fmu_require_rate(Instance *inst, int signal, const char *value, const char *rate);
+/* MaglevSlave.check_wiring: the warnings of a wrong wiring, once each; called at the start of a step. */
+void fmu_check_wiring(Instance *inst, double t, double h);
 
 /* MaglevSlave.effective_input: the signal's values at the current time into out (n,):
  * u + udot e, e = t - t_set (with a second rate: u + udot min(e, H) + udot2 max(e - H, 0), H the

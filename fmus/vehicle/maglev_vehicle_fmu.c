@@ -395,6 +395,9 @@ void *model_create(Instance *inst)
         m->sig_w_magnet = fmu_add_signal(inst, "w_magnet", "wdot_magnet", "wdot_magnet_step2", N_MAG);
         m->sig_w_sensor = fmu_add_signal(inst, "w_sensor", "wdot_sensor", "wdot_sensor_step2", N_CIR);
         ok = m->sig_voltage >= 0 && m->sig_w_magnet >= 0 && m->sig_w_sensor >= 0;
+        /* the surface's rates (RATE_REQUIRED of the Python): without them the vehicle is lost */
+        fmu_require_rate(inst, m->sig_w_magnet, "w_magnet", "wdot_magnet");
+        fmu_require_rate(inst, m->sig_w_sensor, "w_sensor", "wdot_sensor");
     }
     ok = ok && fmu_mark_rate_outputs(inst, "gap_rate", N_CIR) == 0 &&
          fmu_mark_rate_outputs(inst, "force_rate", N_MAG) == 0 && fmu_mark_rate_outputs(inst, "acc_rate", N_CIR) == 0;
@@ -471,11 +474,13 @@ fmi2Status model_update_outputs(Instance *inst, void *model, int with_rates)
 fmi2Status model_do_step(Instance *inst, void *model, double t, double h)
 {
     VehicleFmu *m = model;
-    const Vehicle *v = params(inst, m);
+    const Vehicle *v;
     const VehicleInputs *u;
     double y[STATE_SIZE], w_end[N_MAG], gap[N_MAG];
     int hit;
 
+    fmu_check_wiring(inst, t, h); /* first, as the Python's do_step */
+    v = params(inst, m);
     if (!v)
         return fmi2Error;
     u = inputs_now(inst, m); /* the inputs of this step, at its start */

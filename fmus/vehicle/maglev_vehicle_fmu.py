@@ -75,6 +75,8 @@ class MaglevVehicle(support.MaglevSlave):
     """EMS maglev vehicle: 16 magnet forces out, guideway surface and voltages in."""
 
     description = "10-DOF EMS maglev vehicle with 16 electromagnets in 8 circuits (docs/equations.md)"
+    # the surface's rates (support.MaglevSlave.check_wiring): without them the vehicle is lost (docs/interface.md)
+    RATE_REQUIRED = {"w_magnet": ("w_magnet", "wdot_magnet"), "w_sensor": ("w_sensor", "wdot_sensor")}
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(**kwargs)
@@ -250,6 +252,7 @@ class MaglevVehicle(support.MaglevSlave):
 
     # --- FMI functions ----------------------------------------------------------------------
     def do_step(self, current_time: float, step_size: float) -> bool:
+        self.check_wiring(current_time, step_size)
         p = self.params()
         ahead = self._ahead
         u = self._inputs_now()  # the inputs of this step, at its start
