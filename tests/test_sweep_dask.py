@@ -3,6 +3,14 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -17,6 +25,16 @@ SWEEP = {
     "grid": {"run.speed_kmh": [150.0, 300.0], "run.em_model": ["linear", "nonlinear"]},
 }
 WALL = ("wall_time_s", "wall")
+DASK = Path(sys.executable).with_name("dask")
+# loaded by each worker of the cluster below: this machine's files under MAGLEV_TEST_HIDDEN cannot be opened
+HIDE_FOLDER = """
+import os, sys
+hidden = os.environ["MAGLEV_TEST_HIDDEN"]
+def refuse(event, args):
+    if event == "open" and isinstance(args[0], str) and os.path.abspath(args[0]).startswith(hidden):
+        raise PermissionError(f"hidden from the workers: {args[0]}")
+sys.addaudithook(refuse)
+"""
 
 
 def table(path: Path) -> dict[str, dict[str, str]]:
@@ -60,3 +78,232 @@ def test_unreachable_scheduler_is_a_clear_error() -> None:
 
     with dask.config.set({"distributed.comm.timeouts.connect": "2s"}), pytest.raises(ScenarioError, match="Dask scheduler"):
         make_executor(scheduler="tcp://127.0.0.1:9")
+
+
+@contextmanager
+def started_cluster(tmp_path: Path, workers: int = 2) -> Iterator[tuple[str, Path, list[subprocess.Popen]]]:
+    """A scheduler and ``workers`` worker processes, each in its own working folder and HOME,
+    from which the client's folder ``tmp_path / "client"`` cannot be read: ``(address, client
+    folder, [scheduler process, worker processes])``."""
+    client = tmp_path / "client"
+    client.mkdir()
+    (tmp_path / "hide.py").write_text(HIDE_FOLDER)
+    started: list[subprocess.Popen] = []
+    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
+    try:
+        info = tmp_path / "scheduler.json"
+        scheduler = [DASK, "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard", "--scheduler-file", info]
+        started.append(subprocess.Popen(scheduler, cwd=tmp_path, **quiet))
+        for n in range(1, workers + 1):
+            home = tmp_path / f"worker{n}"
+            home.mkdir()
+            env = {**os.environ, "HOME": str(home), "MAGLEV_TEST_HIDDEN": str(client), "MAGLEV_SENT_FILES": str(home / "sent")}
+            # this machine's compiled kernels (a cold worker compiles them first, for a minute)
+            env["XDG_CACHE_HOME"] = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+            worker = [DASK, "worker", "--scheduler-file", info, "--nthreads", "1", "--no-nanny", "--no-dashboard"]
+            started.append(subprocess.Popen([*worker, "--preload", tmp_path / "hide.py"], cwd=home, env=env, **quiet))
+        deadline = time.monotonic() + 60
+        while not info.is_file() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        address = json.loads(info.read_text())["address"]
+        with distributed.Client(address, timeout=30) as c:
+            c.wait_for_workers(workers, timeout=60)
+        yield address, client, started
+    finally:
+        for process in started:  # single processes (no nanny): nothing is left behind by a kill
+            process.kill()
+            process.wait(timeout=30)
+
+
+@pytest.fixture(scope="module")
+def cluster_without_the_client_files(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, Path]]:
+    """:func:`started_cluster` for the tests of this module: ``(address, client folder)``."""
+    with started_cluster(tmp_path_factory.mktemp("cluster")) as (address, client, _):
+        yield address, client
+
+
+def test_a_profile_file_and_a_users_fmu_travel_with_the_runs(cluster_without_the_client_files, tmp_path: Path) -> None:
+    """Workers that cannot read the client's files run a sweep over a profile CSV and a user's
+    controller FMU (sent by content, cached once per worker under its sha256), with the table
+    of the local run; the fingerprint follows the files' content, not their path."""
+    from orchestrator.sweep.definition import make_spec
+
+    address, client = cluster_without_the_client_files
+    fmu = _example_fmu(client)
+    x = [0.0, 10.0, 20.0, 30.0, 40.0, 50.0]
+    (client / "profile.csv").write_text("x_m,z_r_mm\n" + "".join(f"{v},{0.5 * (i % 2)}\n" for i, v in enumerate(x)))
+    data = {
+        "engine": "cosim",
+        "scenario": {
+            "run": {"run_length_m": 20.0},
+            "guideway": {"n_spans": 2, "monitor_span": 1},
+            "irregularity": {"file": "profile.csv"},
+            "cosim": {"controller_fmu": fmu.name},
+        },
+        "grid": {"run.speed_kmh": [150.0, 300.0]},
+    }
+    sweep = sweep_from_dict(data, name="sent_files", base_dir=client)
+    run_sweep(sweep, tmp_path / "local", executor=make_executor(1), progress=False)
+    cluster = make_executor(scheduler=address)
+    try:
+        run_sweep(sweep, tmp_path / "dask", executor=cluster, progress=False)
+    finally:
+        cluster.shutdown(wait=True)
+    a, b = table(tmp_path / "local" / "sweep.csv"), table(tmp_path / "dask" / "sweep.csv")
+    assert [row["status"] for row in b.values()] == ["ok", "ok"], b
+    for run_id, row in a.items():
+        for key, value in row.items():
+            assert same(value, b[run_id][key]), (run_id, key, value, b[run_id][key])
+    cached = {p.name for p in client.parent.glob("worker*/sent/*/*") if not p.name.startswith(".")}
+    assert cached == {"profile.csv", fmu.name}
+    # a copy of the files elsewhere is the same run; another content is another run
+    spec = make_spec(sweep.base, {"run.speed_kmh": 150.0}, "cosim", False)
+    copy = tmp_path / "copy"
+    copy.mkdir()
+    for name in ("profile.csv", fmu.name):
+        (copy / name).write_bytes((client / name).read_bytes())
+    moved = dataclasses.replace(spec, base_dir=str(copy))
+    assert moved.fingerprint == spec.fingerprint
+    (copy / "profile.csv").write_text((client / "profile.csv").read_text().replace("0.5", "0.25"))
+    assert moved.fingerprint != spec.fingerprint
+
+
+def _example_fmu(folder: Path) -> Path:
+    from orchestrator.cli import EXIT_OK, main
+
+    example = Path(__file__).resolve().parents[1] / "examples" / "controller_fmu" / "maglev_example_pd_controller.py"
+    assert main(["controller", "build", str(example), "--out", str(folder)]) == EXIT_OK
+    return folder / "MaglevExamplePdController.fmu"
+
+
+def test_a_stability_study_on_a_cluster_writes_every_file_on_the_client(cluster_without_the_client_files, tmp_path: Path) -> None:
+    """Workers that cannot read the client's folder: the study's runs/ is the local one, run by
+    run, and a second study reuses every run (none is computed again)."""
+    from orchestrator.sweep import run_stability
+
+    address, client = cluster_without_the_client_files
+    data = {
+        "scenario": {"run": {"run_length_m": 20.0}, "guideway": {"n_spans": 2, "monitor_span": 1}},
+        "grid": {"run.em_model": ["linear", "nonlinear"]},
+        "bisect": {"low": 100.0, "high": 500.0, "scan_step": 200.0, "tolerance": 100.0},
+    }
+    sweep = sweep_from_dict(data, name="study", base_dir=client)
+    local_rows = run_stability(sweep, tmp_path / "local", engine="monolithic", executor=make_executor(1), progress=False)
+    out = client / "study"  # hidden from the workers
+    for attempt in (1, 2):
+        cluster = make_executor(scheduler=address)
+        try:
+            rows = run_stability(sweep, out, engine="monolithic", executor=cluster, progress=False)
+        finally:
+            cluster.shutdown(wait=True)
+        if attempt == 1:
+            written = {p: p.stat().st_mtime_ns for p in out.glob("runs/*/summary.json")}
+    assert [r["result"] for r in rows] == [r["result"] for r in local_rows]
+    assert [r["last_stable"] for r in rows] == [r["last_stable"] for r in local_rows]
+    local_runs = {p.parent.name: json.loads(p.read_text()) for p in (tmp_path / "local").glob("runs/*/summary.json")}
+    cluster_runs = {p.parent.name: json.loads(p.read_text()) for p in out.glob("runs/*/summary.json")}
+    assert len(local_runs) >= 4 and cluster_runs.keys() == local_runs.keys()
+    for run_id, summary in local_runs.items():
+        for key, value in summary.items():
+            if "wall" not in key:
+                assert cluster_runs[run_id][key] == value, (run_id, key)
+    assert {p: p.stat().st_mtime_ns for p in out.glob("runs/*/summary.json")} == written  # the second study ran nothing
+
+
+OTHER_CODE = """
+from orchestrator.sweep import code_version
+code_version.code_digest = lambda: "0123456789abcdef"  # as if a constant of the model had been changed
+"""
+
+
+def test_a_worker_running_other_code_is_refused_naming_both(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A worker whose sources differ is refused before anything runs; every run records the code
+    that computed it and the host, and the fingerprint follows the code."""
+    from orchestrator.sweep import code_version
+    from orchestrator.sweep.definition import make_spec
+    from orchestrator.sweep.executors import OtherCode
+
+    (tmp_path / "other_code.py").write_text(OTHER_CODE)
+    ours = code_version.code_identity()
+    options = {"threads_per_worker": 1, "processes": True, "dashboard_address": None}
+    with distributed.LocalCluster(n_workers=1, preload=[str(tmp_path / "other_code.py")], **options) as cluster:
+        with pytest.raises(OtherCode) as refused:
+            make_executor(scheduler=cluster.scheduler_address)
+    message = str(refused.value)
+    assert "code digest 0123456789abcdef" in message and f"code digest {ours['code_digest']}" in message
+    assert ours["version"] in message
+    sweep = sweep_from_dict(SWEEP, name="recorded", base_dir=tmp_path)
+    run_sweep(sweep, tmp_path / "out", engine="monolithic", executor=make_executor(1), progress=False)
+    summaries = [json.loads(p.read_text()) for p in (tmp_path / "out").glob("runs/*/summary.json")]
+    assert len(summaries) == 4 and all(s["computed_by"] == ours for s in summaries)
+    spec = make_spec(sweep.base, {"run.speed_kmh": 150.0}, "monolithic", False)
+    before = spec.fingerprint
+    monkeypatch.setattr(code_version, "code_digest", lambda: "0123456789abcdef")
+    assert spec.fingerprint != before
+
+
+def test_an_address_that_is_not_a_dask_scheduler_exits_2_at_once(tmp_path: Path, capsys, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A web server (the dashboard port, a typo away) is told apart in seconds, not waited on forever."""
+    import http.server
+    import threading
+
+    from orchestrator.cli import main
+    from orchestrator.sweep import executors
+
+    monkeypatch.setattr(executors, "SCHEDULER_FIRST_BYTES_S", 1.0)
+
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), http.server.SimpleHTTPRequestHandler)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    (tmp_path / "small.toml").write_text('[grid]\n"run.speed_kmh" = [150.0, 300.0]\n')
+    started = time.monotonic()
+    try:
+        code = main(["sweep", str(tmp_path / "small.toml"), "--scheduler", f"tcp://127.0.0.1:{server.server_port}", "--quiet"])
+    finally:
+        server.shutdown()
+    err = capsys.readouterr().err
+    assert code == 2 and "not as a Dask scheduler" in err and "it sent nothing in 1 s" in err, err
+    assert time.monotonic() - started < 10
+
+
+def test_a_scheduler_without_workers_is_said_after_a_short_wait(monkeypatch: pytest.MonkeyPatch) -> None:
+    from orchestrator.scenario import ScenarioError
+    from orchestrator.sweep import executors
+
+    monkeypatch.setattr(executors, "NO_WORKERS_WAIT_S", 1.0)
+    with distributed.LocalCluster(n_workers=0, processes=False, dashboard_address=None) as cluster:
+        started = time.monotonic()
+        with pytest.raises(ScenarioError, match="has no workers .waited 1 s.; nothing was run.*dask worker"):
+            make_executor(scheduler=cluster.scheduler_address)
+        assert time.monotonic() - started < 10
+
+
+def test_a_scheduler_lost_mid_sweep_says_what_was_done_and_a_rerun_resumes(tmp_path: Path) -> None:
+    import threading
+
+    from orchestrator.sweep import WorkerLost
+
+    data = {**SWEEP, "grid": {"run.speed_kmh": [100.0, 150.0, 200.0, 250.0, 300.0, 350.0]}}
+    with started_cluster(tmp_path, workers=1) as (address, client, processes):
+        sweep = sweep_from_dict(data, name="lost", base_dir=client)
+        out = tmp_path / "out"
+
+        def end_the_scheduler_after_a_run() -> None:
+            deadline = time.monotonic() + 60
+            while not list(out.glob("runs/*/summary.json")) and time.monotonic() < deadline:
+                time.sleep(0.02)
+            processes[0].kill()
+
+        threading.Thread(target=end_the_scheduler_after_a_run, daemon=True).start()
+        cluster = make_executor(scheduler=address)
+        with pytest.raises(WorkerLost) as lost:
+            try:
+                run_sweep(sweep, out, engine="monolithic", executor=cluster, progress=False)
+            finally:
+                cluster.shutdown(wait=False)
+    done = len(list(out.glob("runs/*/summary.json")))
+    message = str(lost.value)
+    assert 1 <= done < 6 and "Dask scheduler" in message and "was lost" in message
+    assert f"the {done} runs done are kept" in message and "running the sweep again resumes" in message, message
+    assert len(lost.value.lost) == 6 - done
+    run_sweep(sweep, out, engine="monolithic", executor=make_executor(1), progress=False)  # the rerun does the others
+    assert len(list(out.glob("runs/*/summary.json"))) == 6

@@ -64,7 +64,9 @@ class RunSpec:
         (not the keys of :data:`NOT_IN_FINGERPRINT` at their default, which were added later
         with a default that changes nothing: adding them kept earlier results valid), and the
         content of the controller FMU that runs (:func:`~orchestrator.controllers.choice.content_id`:
-        a user's FMU rebuilt with another default gain and the same GUID is another controller)."""
+        a user's FMU rebuilt with another default gain and the same GUID is another controller);
+        the files the scenario names (a profile CSV, a user's FMU) count by their content, not their path;
+        and the digest of the code that computes it (:func:`~orchestrator.sweep.code_version.code_digest`)."""
         content = self.controller_content
         return self._hash([] if content is None else [content])
 
@@ -83,14 +85,28 @@ class RunSpec:
         if stored_fingerprint == self.fingerprint:
             return True
         content = self.controller_content
-        return content is not None and content.startswith("sources:") and stored_fingerprint == self._hash([])
+        if content is not None and content.startswith("sources:") and stored_fingerprint == self._hash([]):
+            return True
+        # stored before fingerprints held the files' content instead of their paths: the same where
+        # the only file is a user's controller FMU, whose content the fingerprint held already
+        no_profile_file = self.scenario_values.get("irregularity", {}).get("file") is None
+        return content is not None and no_profile_file and stored_fingerprint == self._hash([content], by_content=False)
 
-    def _hash(self, extra: list[str]) -> str:
+    def _hash(self, extra: list[str], by_content: bool = True) -> str:
+        from orchestrator.sweep.sent_files import file_sha256, named_files
+
         values = {s: dict(t) if isinstance(t, dict) else t for s, t in self.scenario_values.items()}
+        if by_content:  # a file a scenario names counts by its content, wherever it lies (a worker's cache, a copy)
+            for (section, key), path in named_files(values, Path(self.base_dir)).items():
+                if path.is_file():
+                    values[section][key] = f"sha256:{file_sha256(path)}"
         for (section, key), default in NOT_IN_FINGERPRINT.items():
             if values.get(section, {}).get(key, default) == default:
                 values.get(section, {}).pop(key, None)
-        text = json.dumps([values, self.engine, self.keep_timeseries, *extra], sort_keys=True, default=str)
+        from orchestrator.sweep.code_version import code_digest
+
+        # the code that computes the run counts: a result of other code is computed again
+        text = json.dumps([values, self.engine, self.keep_timeseries, code_digest(), *extra], sort_keys=True, default=str)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
     def scenario(self) -> Scenario:

@@ -10,8 +10,10 @@ from pathlib import Path
 from typing import Any
 
 from orchestrator.files import WriteError, write_atomic
+from orchestrator.sweep.code_version import code_identity
 from orchestrator.sweep.definition import RunSpec, Sweep, expand_runs
-from orchestrator.sweep.executors import WorkerLost, execute_runs, make_executor
+from orchestrator.sweep.executors import DaskExecutor, WorkerLost, execute_runs, make_executor
+from orchestrator.sweep.sent_files import with_sent_files
 from orchestrator.sweep.store import (
     folder_lock,
     is_done,
@@ -39,10 +41,11 @@ def execute_run(spec: RunSpec) -> dict[str, Any]:
         result = engines.run(spec.scenario(), spec.engine, progress=False)
         summary = summarize(result)
     except Exception as exc:  # noqa: BLE001 - one bad run must not stop the sweep
-        return {"summary": {"status": "error", "error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc()}}
+        error = {"status": "error", "error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc()}
+        return {"summary": {**error, "computed_by": code_identity()}}
     if result.interrupted:
         raise KeyboardInterrupt
-    outcome: dict[str, Any] = {"summary": summary}
+    outcome: dict[str, Any] = {"summary": {**summary, "computed_by": code_identity()}}
     if spec.keep_timeseries:
         outcome["time"] = result.time
         outcome["channels"] = result.channels
@@ -96,7 +99,9 @@ def run_sweep(
 
         try:
             if pending:
-                execute_runs(pending, executor, finished, task=execute_run)
+                # workers of a cluster may not see this machine's files: the files the runs name go with them
+                task = with_sent_files(execute_run, pending) if isinstance(executor, DaskExecutor) else execute_run
+                execute_runs(pending, executor, finished, task=task)
         except WriteError as exc:  # a full disk: say what is kept
             done = len(specs) - len(pending) + sum(counts.values())
             kept = f"runs done before: {done}, kept in {out_dir}/runs/; running the sweep again resumes"

@@ -29,9 +29,12 @@ from orchestrator.sweep.definition import (
     short_id,
     split_key,
 )
-from orchestrator.sweep.executors import WorkerLost, execute_runs, make_executor
+from orchestrator.sweep.executors import DaskExecutor, WorkerLost, execute_runs, make_executor
 from orchestrator.sweep.runner import _progress_bar, execute_run
+from orchestrator.sweep.sent_files import with_sent_files
 from orchestrator.sweep.store import (
+    RUNS_DIR,
+    SUMMARY_FILE,
     csv_columns,
     folder_lock,
     is_done,
@@ -152,6 +155,52 @@ def cached_run(spec: RunSpec, out_dir: Path) -> dict[str, Any]:
     return write_run_result(out_dir, spec, execute_run(spec))
 
 
+@dataclass(frozen=True)
+class CaseOnWorker:
+    """:func:`first_divergence` of a case in a worker that writes nothing (a cluster's, which
+    may not see this machine's folder): the runs stored here already (``stored``: case id ->
+    run id -> summary, read by :func:`stored_summaries`) are reused, and the new ones come back
+    with the row, ``{"row", "new_runs": [(value of the bisected key, outcome)]}``, for this
+    process to write."""
+
+    stored: dict[str, dict[str, dict[str, Any]]]
+
+    def __call__(self, case: StabilityCase) -> dict[str, Any]:
+        known = self.stored.get(case.case_id, {})
+        new_runs: list[tuple[float, dict[str, Any]]] = []
+
+        def run(spec: RunSpec) -> dict[str, Any]:
+            summary = known.get(spec.run_id)
+            if summary is not None and spec.accepts(summary.get("fingerprint")):
+                return summary
+            outcome = execute_run(spec)
+            new_runs.append((spec.parameters[case.settings.key], outcome))
+            return outcome["summary"]
+
+        return {"row": first_divergence(case, run), "new_runs": new_runs}
+
+
+def stored_summaries(out_dir: Path, cases: list[StabilityCase]) -> dict[str, dict[str, dict[str, Any]]]:
+    """The summaries under ``out_dir/runs`` of each case (case id -> run id -> summary), by
+    their parameters (the case's, and the bisected key)."""
+    import json
+
+    by_parameters = {json.dumps(c.parameters, sort_keys=True): c.case_id for c in cases}
+    bisected = cases[0].settings.key if cases else None
+    stored: dict[str, dict[str, dict[str, Any]]] = {}
+    for path in sorted((Path(out_dir) / RUNS_DIR).glob(f"*/{SUMMARY_FILE}")):
+        try:
+            summary = json.loads(path.read_text())
+            parameters = dict(summary["parameters"])
+            parameters.pop(bisected, None)
+        except (OSError, ValueError, KeyError, TypeError):
+            continue  # unreadable: run again
+        case_id = by_parameters.get(json.dumps(parameters, sort_keys=True))
+        if case_id is not None:
+            stored.setdefault(case_id, {})[path.parent.name] = summary
+    return stored
+
+
 def first_divergence(case: StabilityCase, run: Callable[[RunSpec], dict[str, Any]] | None = None) -> dict[str, Any]:
     """Scan then bisect ``case`` for the lowest diverging value of ``case.settings.key``.
 
@@ -255,15 +304,22 @@ def run_stability(
     rows: dict[str, dict[str, Any]] = {}
     bar = _progress_bar(len(cases), f"stability {sweep.name}", progress)
 
-    def finished(case: StabilityCase, row: dict[str, Any]) -> None:
-        rows[case.case_id] = row
+    def finished(case: StabilityCase, result: dict[str, Any]) -> None:
+        if "new_runs" in result:  # computed on a cluster: its runs are written here
+            for value, outcome in result["new_runs"]:
+                write_run_result(out_dir, case.spec(value), outcome)
+            result = result["row"]
+        rows[case.case_id] = result
         bar.update(1)
 
     started = time.perf_counter()
     try:
         with folder_lock(out_dir):  # a second study into the same folder is refused, not run twice
             require_run_paths(out_dir, ["x" * MAX_RUN_ID_CHARS])  # the longest a run id may be
-            execute_runs(cases, executor, finished, task=first_divergence, cost=lambda c: 0.0)
+            task: Callable[[StabilityCase], dict[str, Any]] = first_divergence
+            if isinstance(executor, DaskExecutor):  # its workers compute only, this process writes every file
+                task = with_sent_files(CaseOnWorker(stored_summaries(out_dir, cases)), cases)
+            execute_runs(cases, executor, finished, task=task, cost=lambda c: 0.0)
     except WorkerLost as exc:
         raise WorkerLost(
             f"stability {sweep.name}: {exc}; every run done is kept in {out_dir}/runs/: running the study again "

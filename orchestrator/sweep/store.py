@@ -131,7 +131,7 @@ def is_done(out_dir: Path, spec: RunSpec) -> bool:
 def csv_columns(parameter_keys: list[str], summaries: list[dict[str, Any]]) -> list[str]:
     """run_id, status, the parameters, then every summary key in first-seen order."""
     columns = ["run_id", "status", *parameter_keys]
-    skip = {"parameters", "traceback"}
+    skip = {"parameters", "traceback", "computed_by"}
     for summary in summaries:
         columns += [k for k in summary if k not in columns and k not in skip]
     return columns
