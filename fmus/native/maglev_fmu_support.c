@@ -389,7 +389,7 @@ void fmu_effective_rate(const Instance *inst, int signal, double *out) {
     const Signal *s = &inst->signals[signal];
     for (int i = 0; i < s->n; i++) {
         double elapsed = inst->t - s->times[i];
-        out[i] = (s->rate2 && elapsed != 0.0 && elapsed > 0.5 * inst->step_hint) ? s->rate2[i] : s->rate[i];
+        out[i] = (s->rate2 && elapsed > 0.5 * inst->step_hint) ? s->rate2[i] : s->rate[i];
     }
 }
 
@@ -791,20 +791,19 @@ fmi2Status fmi2Terminate(fmi2Component c) {
 }
 
 /* --- getting and setting values ------------------------------------------------------------------- */
-static int check_refs(Instance *inst, const fmi2ValueReference vr[], size_t n, VarType type, const char *function) {
+static int check_refs(Instance *inst, const fmi2ValueReference vr[], size_t n, const char *function) {
     for (size_t i = 0; i < n; i++) {
         if (vr[i] >= inst->n_refs || !inst->kind[vr[i]]) {
             fmu_log_error(inst, "%s: %s: no variable has value reference %u", inst->name, function, (unsigned)vr[i]);
             return 0;
         }
     }
-    (void)type;
     return 1;
 }
 
 fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Real value[]) {
     Instance *inst = (Instance *)c;
-    if (!check_refs(inst, vr, nvr, VAR_REAL, "fmi2GetReal")) return fmi2Error;
+    if (!check_refs(inst, vr, nvr, "fmi2GetReal")) return fmi2Error;
     int outputs = 0, rates = 0;
     for (size_t i = 0; i < nvr; i++) {
         if (inst->kind[vr[i]] == 1 + CAUSALITY_OUTPUT) outputs = 1;
@@ -821,7 +820,7 @@ fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
 fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Real value[]) {
     Instance *inst = (Instance *)c;
     InstanceData *d = (InstanceData *)inst;
-    if (!check_refs(inst, vr, nvr, VAR_REAL, "fmi2SetReal")) return fmi2Error;
+    if (!check_refs(inst, vr, nvr, "fmi2SetReal")) return fmi2Error;
     unsigned changed = 0, parameters = 0; /* bit k: signal k; bit FMU_MAX_SIGNALS: an input of no signal */
     for (size_t i = 0; i < nvr; i++) {
         unsigned kind = inst->kind[vr[i]];
@@ -847,27 +846,27 @@ fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
 
 fmi2Status fmi2GetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Integer value[]) {
     Instance *inst = (Instance *)c;
-    if (!check_refs(inst, vr, nvr, VAR_INTEGER, "fmi2GetInteger")) return fmi2Error;
+    if (!check_refs(inst, vr, nvr, "fmi2GetInteger")) return fmi2Error;
     for (size_t i = 0; i < nvr; i++) value[i] = inst->integer[vr[i]];
     return fmi2OK;
 }
 
 fmi2Status fmi2GetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Boolean value[]) {
     Instance *inst = (Instance *)c;
-    if (!check_refs(inst, vr, nvr, VAR_BOOLEAN, "fmi2GetBoolean")) return fmi2Error;
+    if (!check_refs(inst, vr, nvr, "fmi2GetBoolean")) return fmi2Error;
     for (size_t i = 0; i < nvr; i++) value[i] = inst->boolean[vr[i]];
     return fmi2OK;
 }
 
 fmi2Status fmi2GetString(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2String value[]) {
     Instance *inst = (Instance *)c;
-    if (!check_refs(inst, vr, nvr, VAR_STRING, "fmi2GetString")) return fmi2Error;
+    if (!check_refs(inst, vr, nvr, "fmi2GetString")) return fmi2Error;
     for (size_t i = 0; i < nvr; i++) value[i] = fmu_string_value(inst, vr[i]);
     return fmi2OK;
 }
 
 static fmi2Status set_parameters(Instance *inst, const fmi2ValueReference vr[], size_t nvr, const char *function) {
-    if (!check_refs(inst, vr, nvr, VAR_REAL, function)) return fmi2Error;
+    if (!check_refs(inst, vr, nvr, function)) return fmi2Error;
     for (size_t i = 0; i < nvr; i++) {
         if (inst->kind[vr[i]] != 1 + CAUSALITY_PARAMETER) {
             fmu_log_error(inst, "%s: %s: value reference %u is not a parameter", inst->name, function, (unsigned)vr[i]);

@@ -85,21 +85,16 @@ class RunSpec:
         if stored_fingerprint == self.fingerprint:
             return True
         content = self.controller_content
-        if content is not None and content.startswith("sources:") and stored_fingerprint == self._hash([]):
-            return True
-        # stored before fingerprints held the files' content instead of their paths: the same where
-        # the only file is a user's controller FMU, whose content the fingerprint held already
-        no_profile_file = self.scenario_values.get("irregularity", {}).get("file") is None
-        return content is not None and no_profile_file and stored_fingerprint == self._hash([content], by_content=False)
+        return content is not None and content.startswith("sources:") and stored_fingerprint == self._hash([])
 
-    def _hash(self, extra: list[str], by_content: bool = True) -> str:
+    def _hash(self, extra: list[str]) -> str:
         from orchestrator.sweep.sent_files import file_sha256, named_files
 
         values = {s: dict(t) if isinstance(t, dict) else t for s, t in self.scenario_values.items()}
-        if by_content:  # a file a scenario names counts by its content, wherever it lies (a worker's cache, a copy)
-            for (section, key), path in named_files(values, Path(self.base_dir)).items():
-                if path.is_file():
-                    values[section][key] = f"sha256:{file_sha256(path)}"
+        # a file a scenario names counts by its content, wherever it lies (a worker's cache, a copy)
+        for (section, key), path in named_files(values, Path(self.base_dir)).items():
+            if path.is_file():
+                values[section][key] = f"sha256:{file_sha256(path)}"
         for (section, key), default in NOT_IN_FINGERPRINT.items():
             if values.get(section, {}).get(key, default) == default:
                 values.get(section, {}).pop(key, None)
