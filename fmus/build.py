@@ -44,7 +44,10 @@ import subprocess
 import sys
 import sysconfig
 import tempfile
+import threading
 import zipfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -509,10 +512,41 @@ def build_all(out_dir: Path | None = None, keys: list[str] | None = None) -> dic
     return {key: build_fmu(key, out) for key in (keys or list(SPECS))}
 
 
+_THREAD_LOCKS: dict[str, threading.Lock] = {}
+_THREAD_LOCKS_GUARD = threading.Lock()
+BUILD_LOCK_FILE = ".build.lock"  # in the FMUs' folder: one build at a time on a machine
+
+
+@contextmanager
+def machine_lock(path: Path) -> Iterator[None]:
+    """Hold the lock file ``path`` within the block, waiting for it: one thread of one process
+    of this machine at a time (several sweep workers that start together build the FMUs and
+    compile the kernels once, the others wait and use them). The lock is the operating
+    system's (``flock``), released when its process ends, however that ends; where there is
+    none (Windows) or the file cannot be made, only the threads of this process wait."""
+    with _THREAD_LOCKS_GUARD:
+        in_process = _THREAD_LOCKS.setdefault(str(path), threading.Lock())
+    with in_process:
+        try:
+            import fcntl
+
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+        except (ImportError, OSError):
+            yield
+            return
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            yield
+        finally:
+            os.close(fd)  # releases the lock
+
+
 def ensure_fmus(out_dir: Path | str | None = None, keys: tuple[str, ...] | list[str] = CORE_FMUS) -> dict[str, Path]:
     """Paths of the FMUs ``keys`` (default the three of the coupled system; add
     ``"pid_controller"`` for the PID controller FMU), building those that are missing or
-    older than their sources.
+    older than their sources; once on a machine, however many processes ask at once
+    (:func:`machine_lock`).
 
     The build runs in a subprocess: building imports the wrapper scripts, and a process
     that later loads the FMUs must import them from the FMUs' own resources, not find
@@ -520,6 +554,15 @@ def ensure_fmus(out_dir: Path | str | None = None, keys: tuple[str, ...] | list[
     ``{"vehicle": Path, "guideway": Path, "controller": Path}``.
     """
     paths = fmu_paths(Path(out_dir) if out_dir is not None else None, keys)
+    if not any(is_stale(path, SPECS[key]) for key, path in paths.items()):
+        return paths
+    with machine_lock(next(iter(paths.values())).parent / BUILD_LOCK_FILE):
+        _build_stale(paths)
+    return paths
+
+
+def _build_stale(paths: dict[str, Path]) -> None:
+    """Build those of ``paths`` ({key: FMU file}) that are missing or stale (in a subprocess)."""
     stale = [key for key, path in paths.items() if is_stale(path, SPECS[key])]
     if stale:
         out = paths[stale[0]].parent
@@ -531,7 +574,6 @@ def ensure_fmus(out_dir: Path | str | None = None, keys: tuple[str, ...] | list[
         proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=BUILD_TIMEOUT_S)
         if proc.returncode != 0:
             raise RuntimeError(f"building FMUs {stale} failed (exit {proc.returncode}):\n{proc.stderr.strip()}")
-    return paths
 
 
 def validate(paths: dict[str, Path]) -> dict[str, list[str]]:

@@ -225,20 +225,20 @@ def _sweep_of(path_or_grid: Any, base: Scenario | PathLike | None, zipped: dict 
     raise ScenarioError(f"expected a sweep file or a grid {{'section.key': [values]}}, got {path_or_grid!r}")
 
 
-def _executor(workers: int | None, scheduler: str | None):
+def _executor(workers: int | None, scheduler: str | None, wait_for_workers: float):
     from orchestrator.sweep import make_executor
 
-    return make_executor(workers, scheduler)
+    return make_executor(workers, scheduler, wait_for_workers)
 
 
 @contextmanager
-def _study_folder(out: PathLike | None, prefix: str, workers: int | None, scheduler: str | None):
+def _study_folder(out: PathLike | None, prefix: str, workers: int | None, scheduler: str | None, wait_for_workers: float):
     """``(folder, executor)`` of a sweep or stability study: ``out`` (checked to be writable),
     or a temporary folder removed afterwards; the executor is shut down at the end."""
     if out is not None:
         prepare_output_dir(out, "out")
     with tempfile.TemporaryDirectory(prefix=prefix) if out is None else nullcontext(out) as folder:
-        executor = _executor(workers, scheduler)
+        executor = _executor(workers, scheduler, wait_for_workers)
         try:
             yield Path(folder), executor
         finally:
@@ -259,6 +259,7 @@ def sweep(
     engine: str | None = None,
     workers: int | None = None,
     scheduler: str | None = None,
+    wait_for_workers: float = 10.0,
     parquet: bool = False,
     progress: bool | None = None,
 ):
@@ -271,6 +272,9 @@ def sweep(
     "vehicle.i0_a": [15.56, 19.45]}}``). ``out``: the sweep's folder (runs, ``sweep.csv``,
     with ``parquet`` also ``sweep.parquet``), resumed when run again; default a temporary
     folder, removed afterwards. ``workers``: processes (default all cores, 1 = this process).
+    ``scheduler``: a Dask scheduler's address (its workers compute instead, docs/studies.md);
+    ``wait_for_workers`` [s]: how long it is given to get a worker when it has none
+    (``math.inf``: until one joins).
     """
     from orchestrator.sweep import expand_runs, run_sweep, sweep_frame
 
@@ -279,7 +283,7 @@ def sweep(
     specs = expand_runs(definition, name)  # every run validated before anything starts
     if parquet:
         _require_parquet()
-    with _study_folder(out, "maglev-sweep-", workers, scheduler) as (folder, executor):
+    with _study_folder(out, "maglev-sweep-", workers, scheduler, wait_for_workers) as (folder, executor):
         table = run_sweep(definition, folder, name, executor, progress=_progress(progress), parquet=parquet, specs=specs)
     frame = sweep_frame(*table)
     frame.attrs.update(sweep=definition.name, out_dir=None if out is None else str(out))
@@ -293,6 +297,7 @@ def stability(
     engine: str | None = None,
     workers: int | None = None,
     scheduler: str | None = None,
+    wait_for_workers: float = 10.0,
     progress: bool | None = None,
 ):
     """Run a stability study (a sweep file with ``[bisect]``, or its loaded ``Sweep``) and return one row per case:
@@ -305,7 +310,7 @@ def stability(
     definition = _sweep_of(path, None, None, None)
     name = _engine(engine or definition.engine, {})
     stability_cases(definition, name, Path(out or "."))  # every case valid before its folder is made
-    with _study_folder(out, "maglev-stability-", workers, scheduler) as (folder, executor):
+    with _study_folder(out, "maglev-stability-", workers, scheduler, wait_for_workers) as (folder, executor):
         rows = run_stability(definition, folder, engine=name, executor=executor, progress=_progress(progress))
     frame = pd.DataFrame.from_records([{k: v for k, v in r.items() if k != "evaluated"} for r in rows])
     frame.attrs.update(sweep=definition.name, out_dir=None if out is None else str(out))

@@ -10,6 +10,7 @@ keeps and writes what it computed, marked as interrupted), 143 the same for SIGT
 from __future__ import annotations
 
 import argparse
+import math
 import signal
 import sys
 from pathlib import Path
@@ -61,14 +62,6 @@ def _exit_code(status: str) -> int:
     return {"ok": EXIT_OK, "diverged": EXIT_DIVERGED}.get(status, EXIT_ERROR)
 
 
-def _note_compilation() -> None:
-    """Say so before a run spends its first seconds compiling (the user would see nothing)."""
-    from fmus.maglev_fmu_support import jit_cache_is_cold
-
-    if jit_cache_is_cold():
-        print("maglev: first run of this version: compiling the model kernels with numba (~10 s, cached after)", file=sys.stderr)
-
-
 def _text(value: Any, digits: int = 4) -> str:
     """A value as a user reads it: numbers short, null as 'n/a'."""
     if value is None:
@@ -91,7 +84,6 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.parquet:
         _api().api._require_parquet()
     print(f"maglev: {engines.describe(scenario, engine)}", file=sys.stderr)
-    _note_compilation()
     result = _api().run(scenario, engine, progress=_progress(args))
     summary = result.save(out, parquet=args.parquet)
     _print_summary(summary, out, args.parquet)
@@ -150,7 +142,6 @@ def cmd_compare(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
     print(f"maglev: {engines.describe(scenario, 'cosim')}", file=sys.stderr)
-    _note_compilation()
     comparison = _api().compare(scenario, progress=_progress(args))
     report = comparison.save(out)
     ref, other = comparison.reference, comparison.other
@@ -201,6 +192,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             engine=args.engine,
             workers=args.workers,
             scheduler=args.scheduler,
+            wait_for_workers=args.wait_for_workers,
             parquet=args.parquet,
             progress=not args.quiet,
         )
@@ -225,7 +217,13 @@ def cmd_stability(args: argparse.Namespace) -> int:
     out = _sweep_out(args, definition, stability=True)
     print(f"maglev: stability {definition.name}: {describe_scan(definition)}", file=sys.stderr)
     table = _api().stability(
-        definition, out=out, engine=args.engine, workers=args.workers, scheduler=args.scheduler, progress=not args.quiet
+        definition,
+        out=out,
+        engine=args.engine,
+        workers=args.workers,
+        scheduler=args.scheduler,
+        wait_for_workers=args.wait_for_workers,
+        progress=not args.quiet,
     )
     key = parse_bisect(definition.bisect).key
     for case_id, row in table.iterrows():
@@ -233,6 +231,51 @@ def cmd_stability(args: argparse.Namespace) -> int:
     if args.quiet:
         print(f"  results in {out}/ (stability.csv, stability.json, runs/)")
     return EXIT_ERROR if (table["result"] == "error").any() else EXIT_OK
+
+
+def cmd_worker(args: argparse.Namespace) -> int:
+    """Make this machine ready (FMUs built, kernels compiled: once), then run ``dask worker``
+    with one single-thread process per core (it runs until stopped)."""
+    import os
+
+    from orchestrator.scenario import default_scenario
+    from orchestrator.sweep.dask_cluster import worker_command
+    from orchestrator.sweep.executors import default_workers
+    from orchestrator.system import fmu_kind
+    from orchestrator.warm import marker, ready_for, run_kind
+
+    kinds = []
+    for engine in args.engine or ["cosim", "monolithic"]:
+        engines.resolve(engine)
+        fmus = fmu_kind(default_scenario()) if engine == "cosim" else ""
+        kinds.append((engine, fmus))
+    for engine, fmus in kinds:
+        if not ready_for(engine, fmus) and marker(run_kind(engine, fmus)).is_file():
+            print(f"maglev: {run_kind(engine, fmus)}: ready (compiled and built before)", file=sys.stderr)
+    if args.warm_only:
+        return EXIT_OK
+    if args.address is None:
+        raise ScenarioError("maglev worker: the scheduler's address is missing (e.g. tcp://10.0.0.5:8786); or --warm-only")
+    try:
+        import distributed  # noqa: F401
+    except ImportError:
+        raise ScenarioError("maglev worker needs Dask: pip install 'maglev-cosim[dask]'") from None
+    command = worker_command(args.address, args.nworkers or default_workers())
+    print(f"maglev: starting {' '.join(command)}", file=sys.stderr, flush=True)
+    os.execv(command[0], command)
+    return EXIT_ERROR  # not reached
+
+
+def _seconds_or_forever(text: str) -> float:
+    if text.strip().lower() in ("forever", "inf"):
+        return math.inf
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected seconds >= 0, or forever") from None
+    if not value >= 0 or math.isinf(value):
+        raise argparse.ArgumentTypeError(f"{text!r}: not allowed; allowed: seconds >= 0, or forever")
+    return value
 
 
 # --- FMUs and SSP -----------------------------------------------------------------------------
@@ -371,6 +414,13 @@ def _add_sweep_options(parser: argparse.ArgumentParser, engine_help: str) -> Non
         "--workers", type=_whole_number_at_least_1, help="parallel worker processes (default: all cores; 1 = in this process)"
     )
     parser.add_argument("--scheduler", metavar="ADDRESS", help="run on a Dask distributed cluster (scheduler address)")
+    parser.add_argument(
+        "--wait-for-workers",
+        type=_seconds_or_forever,
+        default=10.0,
+        metavar="SECONDS",
+        help="with --scheduler: how long to wait for a worker when there is none (default 10; forever: until one joins)",
+    )
     parser.add_argument("--out", help="output folder (default results/sweeps/<sweep name>)")
     parser.add_argument("--engine", help=engine_help)
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -414,6 +464,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_sweep_options(stability, "engine for every run")
     stability.set_defaults(func=cmd_stability)
+
+    worker = sub.add_parser(
+        "worker", help="start the workers of a Dask cluster on this machine: one process per core, ready from the first run"
+    )
+    worker.add_argument("address", nargs="?", help="the scheduler's address, as `dask scheduler` prints it (tcp://HOST:8786)")
+    worker.add_argument("--nworkers", type=_whole_number_at_least_1, help="worker processes (default: all cores)")
+    worker.add_argument(
+        "--engine",
+        action="append",
+        help="engine whose kernels and FMUs to make ready first (repeatable; default cosim and monolithic)",
+    )
+    worker.add_argument("--warm-only", action="store_true", help="only build the FMUs and compile the kernels, then end")
+    worker.set_defaults(func=cmd_worker)
 
     from orchestrator import report  # the paper's studies (figures and findings)
 

@@ -60,8 +60,16 @@ def check(scenario: Scenario, engine: str) -> None:
 
 def run(scenario: Scenario, engine: str | None = None, progress: bool | None = None) -> RunResult:
     """Run ``scenario`` with ``engine`` (default: co-simulation when available)."""
+    from orchestrator.warm import ready_for
+
     name = resolve(engine)
     check(scenario, name)
+    if name == "cosim":
+        from orchestrator.system import fmu_kind
+
+        ready_for(name, fmu_kind(scenario))  # the FMUs built and kernels compiled once per machine
+    else:
+        ready_for(name)
     return available()[name](scenario, progress=progress)
 
 

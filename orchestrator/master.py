@@ -415,6 +415,12 @@ def run_cosim(
         channels=recorder.channels(),
         wall_time_s=_time.perf_counter() - t_wall,
         divergence=divergence,
-        extra={"macro_step_s": h, "scheme": scheme, "iterations": iterations, "fmus": system.fmus},
+        extra={
+            "macro_step_s": h,
+            "scheme": scheme,
+            "iterations": iterations,
+            "fmus": system.fmus,
+            "fmu_guids": {name: unit.md.guid for name, unit in cosim.units.items()},
+        },
         interrupted=interrupted,
     )

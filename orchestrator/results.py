@@ -329,8 +329,19 @@ def summarize(result: RunResult) -> dict[str, Any]:
             diverged_magnet=d.magnet,
             diverged_bogie=d.bogie,
         )
-    out.update(result.extra)
-    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in out.items()}
+    out.update({k: v for k, v in result.extra.items() if k != "fmu_guids"})
+    out = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in out.items()}
+    out["computed_by"] = computed_by(result)
+    return out
+
+
+def computed_by(result: RunResult) -> dict[str, Any]:
+    """The code that computed ``result``: package version, code digest, host and, for a
+    co-simulation, the GUID of each FMU it ran (``{unit: guid}``)."""
+    from orchestrator.code_version import code_identity
+
+    guids = result.extra.get("fmu_guids")
+    return {**code_identity(), **({"fmu_guids": guids} if guids else {})}
 
 
 def _daf_defined(

@@ -211,7 +211,7 @@ def test_a_stability_study_on_a_cluster_writes_every_file_on_the_client(cluster_
 
 
 OTHER_CODE = """
-from orchestrator.sweep import code_version
+from orchestrator import code_version
 code_version.code_digest = lambda: "0123456789abcdef"  # as if a constant of the model had been changed
 """
 
@@ -219,9 +219,12 @@ code_version.code_digest = lambda: "0123456789abcdef"  # as if a constant of the
 def test_a_worker_running_other_code_is_refused_naming_both(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """A worker whose sources differ is refused before anything runs; every run records the code
     that computed it and the host, and the fingerprint follows the code."""
-    from orchestrator.sweep import code_version
+    from fmpy import read_model_description
+
+    from orchestrator import code_version
+    from orchestrator.sweep.dask_cluster import OtherCode
     from orchestrator.sweep.definition import make_spec
-    from orchestrator.sweep.executors import OtherCode
+    from orchestrator.system import ensure_kind
 
     (tmp_path / "other_code.py").write_text(OTHER_CODE)
     ours = code_version.code_identity()
@@ -236,6 +239,14 @@ def test_a_worker_running_other_code_is_refused_naming_both(tmp_path: Path, monk
     run_sweep(sweep, tmp_path / "out", engine="monolithic", executor=make_executor(1), progress=False)
     summaries = [json.loads(p.read_text()) for p in (tmp_path / "out").glob("runs/*/summary.json")]
     assert len(summaries) == 4 and all(s["computed_by"] == ours for s in summaries)
+    # a co-simulation records the GUIDs of the FMUs it ran
+    cosim = sweep_from_dict({**SWEEP, "grid": {"run.speed_kmh": [150.0]}}, name="recorded_fmus", base_dir=tmp_path)
+    run_sweep(cosim, tmp_path / "cosim", engine="cosim", executor=make_executor(1), progress=False)
+    [summary] = [json.loads(p.read_text()) for p in (tmp_path / "cosim").glob("runs/*/summary.json")]
+    guids = summary["computed_by"].pop("fmu_guids")
+    assert summary["computed_by"] == ours
+    for unit, path in ensure_kind("native", None, ("vehicle", "guideway", "controller")).items():
+        assert guids[unit] == read_model_description(str(path)).guid, unit
     spec = make_spec(sweep.base, {"run.speed_kmh": 150.0}, "monolithic", False)
     before = spec.fingerprint
     monkeypatch.setattr(code_version, "code_digest", lambda: "0123456789abcdef")
@@ -248,9 +259,9 @@ def test_an_address_that_is_not_a_dask_scheduler_exits_2_at_once(tmp_path: Path,
     import threading
 
     from orchestrator.cli import main
-    from orchestrator.sweep import executors
+    from orchestrator.sweep import dask_cluster
 
-    monkeypatch.setattr(executors, "SCHEDULER_FIRST_BYTES_S", 1.0)
+    monkeypatch.setattr(dask_cluster, "SCHEDULER_FIRST_BYTES_S", 1.0)
 
     server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), http.server.SimpleHTTPRequestHandler)
     threading.Thread(target=server.serve_forever, daemon=True).start()
@@ -265,16 +276,42 @@ def test_an_address_that_is_not_a_dask_scheduler_exits_2_at_once(tmp_path: Path,
     assert time.monotonic() - started < 10
 
 
-def test_a_scheduler_without_workers_is_said_after_a_short_wait(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_scheduler_without_workers_is_said_after_a_short_wait() -> None:
     from orchestrator.scenario import ScenarioError
-    from orchestrator.sweep import executors
 
-    monkeypatch.setattr(executors, "NO_WORKERS_WAIT_S", 1.0)
     with distributed.LocalCluster(n_workers=0, processes=False, dashboard_address=None) as cluster:
         started = time.monotonic()
-        with pytest.raises(ScenarioError, match="has no workers .waited 1 s.; nothing was run.*dask worker"):
-            make_executor(scheduler=cluster.scheduler_address)
+        with pytest.raises(ScenarioError, match="no workers .waited 1 s.; nothing was run.*maglev worker .*--wait-for-workers"):
+            make_executor(scheduler=cluster.scheduler_address, wait_for_workers=1.0)
         assert time.monotonic() - started < 10
+
+
+def test_waiting_for_workers_as_the_user_chose(monkeypatch: pytest.MonkeyPatch) -> None:
+    """After the short wait the user is told and the wait goes on as chosen: it ends with an
+    error when no worker came, or goes on with the sweep when one joins (``forever``); a
+    worker of several threads is named."""
+    import math
+    import threading
+
+    from orchestrator.scenario import ScenarioError
+    from orchestrator.sweep import dask_cluster
+
+    monkeypatch.setattr(dask_cluster, "NO_WORKERS_WAIT_S", 1.0)
+    said: list[str] = []
+    with distributed.LocalCluster(n_workers=0, threads_per_worker=2, processes=False, dashboard_address=None) as cluster:
+        with pytest.raises(ScenarioError, match="got no worker in 3 s; nothing was run"):
+            dask_cluster.DaskExecutor(cluster.scheduler_address, 3.0, say=said.append)
+        assert len(said) == 1 and "has no workers yet; waiting up to 2 s more" in said[0], said
+        said.clear()
+        threading.Timer(3.0, lambda: cluster.scale(1)).start()
+        executor = dask_cluster.DaskExecutor(cluster.scheduler_address, math.inf, say=said.append)
+        try:
+            assert executor.submit(sum, [1, 2]).result(timeout=30) == 3
+        finally:
+            executor.shutdown()
+        assert "has no workers yet; waiting until one joins (--wait-for-workers" in said[0], said
+        # the worker that joined is one process of two threads: said too
+        assert len(said) == 2 and "several threads in one process" in said[1] and "maglev worker" in said[1], said
 
 
 def test_a_scheduler_lost_mid_sweep_says_what_was_done_and_a_rerun_resumes(tmp_path: Path) -> None:
@@ -307,3 +344,108 @@ def test_a_scheduler_lost_mid_sweep_says_what_was_done_and_a_rerun_resumes(tmp_p
     assert len(lost.value.lost) == 6 - done
     run_sweep(sweep, out, engine="monolithic", executor=make_executor(1), progress=False)  # the rerun does the others
     assert len(list(out.glob("runs/*/summary.json"))) == 6
+
+
+LONGER = {  # runs of about a second each, so that a worker can be killed in the middle of one
+    "scenario": {"run": {"run_length_m": 150.0}, "guideway": {"n_spans": 8, "monitor_span": 4}},
+    "grid": {"run.speed_kmh": [150.0, 200.0, 250.0, 300.0, 350.0, 400.0]},
+}
+
+
+def kill_after_first_run(out: Path, process: subprocess.Popen) -> None:
+    """``kill -9`` of ``process`` once the first run of the sweep into ``out`` is stored (in a thread)."""
+    import threading
+
+    def kill() -> None:
+        deadline = time.monotonic() + 120
+        while not list(out.glob("runs/*/summary.json")) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        process.kill()
+
+    threading.Thread(target=kill, daemon=True).start()
+
+
+def test_a_worker_killed_mid_sweep_the_other_finishes_it(tmp_path: Path) -> None:
+    """``kill -9`` of one of two workers in the middle of a sweep: the scheduler gives its run to
+    the other, and the table is the local one."""
+    with started_cluster(tmp_path, workers=2) as (address, client, processes):
+        sweep = sweep_from_dict(LONGER, name="killed", base_dir=client)
+        kill_after_first_run(tmp_path / "dask", processes[1])
+        cluster = make_executor(scheduler=address)
+        try:
+            run_sweep(sweep, tmp_path / "dask", engine="monolithic", executor=cluster, progress=False)
+        finally:
+            cluster.shutdown(wait=True)
+        assert processes[1].poll() is not None  # it was killed during the sweep
+    run_sweep(sweep, tmp_path / "local", engine="monolithic", executor=make_executor(1), progress=False)
+    a, b = table(tmp_path / "local" / "sweep.csv"), table(tmp_path / "dask" / "sweep.csv")
+    assert len(b) == 6 and all(row["status"] == "ok" for row in b.values())
+    for run_id, row in a.items():
+        for key, value in row.items():
+            assert same(value, b[run_id][key]), (run_id, key, value, b[run_id][key])
+
+
+def test_every_worker_lost_mid_sweep_says_what_was_done_and_a_rerun_resumes(tmp_path: Path, capsys) -> None:
+    """The only worker killed: after the chosen wait the sweep stops (exit 1) with the runs done,
+    kept, and that a rerun resumes; no bar that never moves."""
+    from orchestrator.cli import main
+
+    (tmp_path / "sweep.toml").write_text(
+        '[scenario.run]\nrun_length_m = 150.0\n[scenario.guideway]\nn_spans = 8\nmonitor_span = 4\n'
+        '[grid]\n"run.speed_kmh" = [150.0, 200.0, 250.0, 300.0, 350.0, 400.0]\n'
+    )
+    out = tmp_path / "out"
+    with started_cluster(tmp_path, workers=1) as (address, client, processes):
+        kill_after_first_run(out, processes[1])
+        started = time.monotonic()
+        command = ["sweep", str(tmp_path / "sweep.toml"), "--engine", "monolithic", "--out", str(out), "--quiet"]
+        code = main([*command, "--scheduler", address, "--wait-for-workers", "3"])
+        took = time.monotonic() - started
+    err = capsys.readouterr().err
+    done = len(list(out.glob("runs/*/summary.json")))
+    assert code == 1 and 1 <= done < 6, (code, done, err)
+    assert f"every worker of the Dask scheduler {address} was lost" in err and "none joined for" in err, err
+    assert f"the {done} runs done are kept in {out}/" in err and "running the sweep again resumes" in err, err
+    assert took < 60, took
+    assert main([*command, "--workers", "1"]) == 0  # the rerun does the others
+    assert len(list(out.glob("runs/*/summary.json"))) == 6
+
+
+def test_maglev_worker_starts_one_single_thread_process_per_core_that_runs_a_sweep(tmp_path: Path, capsys) -> None:
+    """The one command of docs/studies.md: ``maglev worker ADDRESS --nworkers 2`` makes the
+    machine ready, then starts two worker processes of one thread each, which run a sweep."""
+    import signal
+
+    from orchestrator.cli import main
+
+    assert main(["worker"]) == 2 and "the scheduler's address is missing" in capsys.readouterr().err
+    info = tmp_path / "scheduler.json"
+    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
+    scheduler = [DASK, "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard", "--scheduler-file", info]
+    processes = [subprocess.Popen(scheduler, cwd=tmp_path, start_new_session=True, **quiet)]
+    try:
+        deadline = time.monotonic() + 60
+        while not info.is_file() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        address = json.loads(info.read_text())["address"]
+        maglev = Path(sys.executable).with_name("maglev")
+        log = (tmp_path / "worker.log").open("w")
+        processes.append(
+            subprocess.Popen([maglev, "worker", address, "--nworkers", "2"], stdout=log, stderr=log, start_new_session=True)
+        )
+        with distributed.Client(address, timeout=30) as c:
+            c.wait_for_workers(2, timeout=120)
+            assert [w["nthreads"] for w in c.scheduler_info()["workers"].values()] == [1, 1]
+        sweep = sweep_from_dict(SWEEP, name="maglev_worker", base_dir=tmp_path)
+        cluster = make_executor(scheduler=address)
+        try:
+            run_sweep(sweep, tmp_path / "out", engine="monolithic", executor=cluster, progress=False)
+        finally:
+            cluster.shutdown(wait=True)
+        assert [r["status"] for r in table(tmp_path / "out" / "sweep.csv").values()] == ["ok"] * 4
+        said = (tmp_path / "worker.log").read_text()
+        assert "--nworkers 2 --nthreads 1" in said and "monolithic: ready" in said, said
+    finally:
+        for process in processes:  # the worker's nannies and processes are in its session
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait(timeout=30)

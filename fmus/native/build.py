@@ -273,14 +273,20 @@ def is_stale(fmu: Path, key: str) -> bool:
 
 
 def ensure_fmus(out_dir: Path | str | None = None, keys: tuple[str, ...] | list[str] = python_build.CORE_FMUS) -> dict[str, Path]:
-    """Paths of the native FMUs ``keys``, building those missing or older than their sources."""
+    """Paths of the native FMUs ``keys``, building those missing or older than their sources
+    (once on a machine, however many processes ask at once: :func:`fmus.build.machine_lock`)."""
     paths = fmu_paths(Path(out_dir) if out_dir is not None else None, keys)
-    stale = [key for key, path in paths.items() if is_stale(path, key)]
-    if stale:
-        print(f"maglev: building native FMUs {', '.join(stale)} into {paths[stale[0]].parent} ...", file=sys.stderr, flush=True)
-        python = python_build.ensure_fmus(keys=stale)
-        for key in stale:
-            build_fmu(key, paths[key].parent, python[key])
+    if not any(is_stale(path, key) for key, path in paths.items()):
+        return paths
+    with python_build.machine_lock(next(iter(paths.values())).parent / python_build.BUILD_LOCK_FILE):
+        stale = [key for key, path in paths.items() if is_stale(path, key)]
+        if stale:
+            print(
+                f"maglev: building native FMUs {', '.join(stale)} into {paths[stale[0]].parent} ...", file=sys.stderr, flush=True
+            )
+            python = python_build.ensure_fmus(keys=stale)
+            for key in stale:
+                build_fmu(key, paths[key].parent, python[key])
     return paths
 
 

@@ -42,6 +42,7 @@ The modules, in the order a sweep goes through them:
 * :mod:`~orchestrator.sweep.stability`: ``[bisect]`` studies, the first diverging speed.
 """
 
+from orchestrator.sweep.dask_cluster import DaskExecutor
 from orchestrator.sweep.definition import (
     SWEEP_KEYS,
     Axis,
@@ -60,7 +61,6 @@ from orchestrator.sweep.definition import (
     sweep_from_grid,
 )
 from orchestrator.sweep.executors import (
-    DaskExecutor,
     SerialExecutor,
     WorkerLost,
     WorkerPool,

@@ -66,7 +66,7 @@ class RunSpec:
         content of the controller FMU that runs (:func:`~orchestrator.controllers.choice.content_id`:
         a user's FMU rebuilt with another default gain and the same GUID is another controller);
         the files the scenario names (a profile CSV, a user's FMU) count by their content, not their path;
-        and the digest of the code that computes it (:func:`~orchestrator.sweep.code_version.code_digest`)."""
+        and the digest of the code that computes it (:func:`~orchestrator.code_version.code_digest`)."""
         content = self.controller_content
         return self._hash([] if content is None else [content])
 
@@ -98,7 +98,7 @@ class RunSpec:
         for (section, key), default in NOT_IN_FINGERPRINT.items():
             if values.get(section, {}).get(key, default) == default:
                 values.get(section, {}).pop(key, None)
-        from orchestrator.sweep.code_version import code_digest
+        from orchestrator.code_version import code_digest
 
         # the code that computes the run counts: a result of other code is computed again
         text = json.dumps([values, self.engine, self.keep_timeseries, code_digest(), *extra], sort_keys=True, default=str)

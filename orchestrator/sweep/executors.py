@@ -5,7 +5,8 @@ leaves to chance: its workers end when this process ends, however it ends (``kil
 included: ``PR_SET_PDEATHSIG`` on Linux, and a thread in each worker that watches its
 parent); on an interruption (Ctrl-C, SIGTERM) they are stopped at once instead of finishing
 their runs; and a worker that ends abruptly (killed, out of memory, a crash) is reported with
-the runs it and the others had in hand (:class:`WorkerLost`).
+the runs it and the others had in hand (:class:`WorkerLost`). The Dask cluster's executor
+is in :mod:`orchestrator.sweep.dask_cluster`.
 """
 
 from __future__ import annotations
@@ -21,13 +22,13 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import CancelledError, Executor, Future, ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, CancelledError, Executor, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import Any
 
 from orchestrator.scenario import ScenarioError
-from orchestrator.sweep.code_version import code_identity, describe
+from orchestrator.sweep.dask_cluster import NO_WORKERS_WAIT_S, DaskExecutor, NoWorkersLeft
 
 PARENT_CHECK_INTERVAL_S = 1.0  # how often a worker's watch thread looks for its parent
 PR_SET_PDEATHSIG = 1  # prctl(2) option: the signal a process gets when its parent ends (Linux)
@@ -52,111 +53,6 @@ def default_workers() -> int:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # not on Linux
         return max(1, os.cpu_count() or 1)
-
-
-SCHEDULER_CONNECT_S = 10.0  # how long a Dask scheduler is given to answer
-SCHEDULER_FIRST_BYTES_S = 5.0  # a Dask scheduler greets a new connection at once; other servers wait for a request
-NO_WORKERS_WAIT_S = 10.0  # how long a scheduler without workers is given to get one before the sweep stops
-
-
-def probe_scheduler(address: str) -> None:
-    """A ScenarioError at once, instead of a wait without end, when ``address`` (tcp) answers
-    but not as a Dask scheduler: a Dask scheduler sends its handshake (a length-prefixed frame)
-    as soon as it accepts a connection; a web server (the dashboard port, a typo away) sends
-    nothing until it gets a request. Other protocols (tls, ucx) are left to Dask."""
-    import socket
-
-    from distributed.comm import parse_address, parse_host_port
-
-    try:
-        scheme, location = parse_address(address)
-        host, port = parse_host_port(location)
-    except (ValueError, TypeError):
-        return  # Dask says what is wrong with it
-    if scheme != "tcp" or port is None:
-        return
-    try:
-        with socket.create_connection((host, int(port)), timeout=SCHEDULER_CONNECT_S) as connection:
-            connection.settimeout(SCHEDULER_FIRST_BYTES_S)
-            first = connection.recv(16)
-    except TimeoutError:
-        first = b""
-    except OSError as exc:
-        raise ScenarioError(f"--scheduler {address!r}: cannot reach the Dask scheduler: {exc}") from None
-    frame_length = int.from_bytes(first[:8], "little") if len(first) >= 8 else 0
-    if not 0 < frame_length < 2**30:
-        heard = f"it sent {first[:16]!r}" if first else f"it sent nothing in {SCHEDULER_FIRST_BYTES_S:g} s"
-        raise ScenarioError(
-            f"--scheduler {address!r}: answers, but not as a Dask scheduler ({heard}; a web server, such as the Dask "
-            "dashboard, waits for a request); allowed: the scheduler's address, as `dask scheduler` prints it "
-            "(tcp://HOST:8786 by default)"
-        )
-
-
-class DaskExecutor(Executor):
-    """The tasks go to a Dask distributed cluster (``distributed.Client(address)``); the
-    futures are concurrent.futures ones, so :func:`execute_runs` works unchanged."""
-
-    def __init__(self, address: str) -> None:
-        try:
-            from distributed import Client
-        except ImportError:
-            raise ScenarioError("--scheduler needs Dask: pip install 'maglev-cosim[dask]'") from None
-        probe_scheduler(address)
-        try:
-            self.client = Client(address, timeout=SCHEDULER_CONNECT_S)
-        except (OSError, TimeoutError, ValueError) as exc:
-            raise ScenarioError(f"--scheduler {address!r}: cannot reach the Dask scheduler: {exc}") from None
-        self.address = address
-        self.code = code_identity()
-        try:
-            try:
-                self.client.wait_for_workers(1, timeout=NO_WORKERS_WAIT_S)
-            except TimeoutError:
-                raise ScenarioError(
-                    f"--scheduler {address!r}: the Dask scheduler has no workers (waited {NO_WORKERS_WAIT_S:g} s); nothing "
-                    f"was run; allowed: start workers first, on each machine: dask worker {address}"
-                ) from None
-            for worker, theirs in self.client.run(code_identity).items():  # the workers there now; later ones: on_same_code
-                refuse_other_code(self.code, {**theirs, "worker": worker})
-        except BaseException:
-            self.client.close()
-            raise
-        self._executor = self.client.get_executor(pure=False)  # every run is a task of its own
-        self._submitted: list[Future] = []
-
-    def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Future:
-        future = self._executor.submit(on_same_code, self.code, fn, *args, **kwargs)
-        self._submitted.append(future)
-        return future
-
-    def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
-        if cancel_futures:
-            for future in self._submitted:
-                future.cancel()
-        self._executor.shutdown(wait=wait)
-        self.client.close()
-
-
-class OtherCode(ScenarioError):
-    """A worker of the cluster runs other code than this process (another version, or changed
-    sources): its results would not be this code's, so it computes nothing."""
-
-
-def refuse_other_code(ours: dict[str, Any], theirs: dict[str, Any]) -> None:
-    """An :class:`OtherCode` naming both when ``theirs`` (a worker's :func:`code_identity`) is not ``ours``."""
-    if theirs.get("code_digest") != ours.get("code_digest"):
-        raise OtherCode(
-            f"worker {theirs.get('worker') or theirs.get('host')} (host {theirs.get('host')}) runs {describe(theirs)}; "
-            f"this machine ({ours.get('host')}) runs {describe(ours)}: refused, nothing was computed there; allowed: "
-            "workers with the same maglev-cosim installed (the same version and sources)"
-        )
-
-
-def on_same_code(ours: dict[str, Any], fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Any:
-    """In a worker: ``fn(*args, **kwargs)`` if this worker runs the code ``ours`` describes, else :class:`OtherCode`."""
-    refuse_other_code(ours, {**code_identity(), "worker": f"pid {os.getpid()}"})
-    return fn(*args, **kwargs)
 
 
 class WorkerLost(RuntimeError):
@@ -334,15 +230,18 @@ def require_main_guard() -> None:
     )
 
 
-def make_executor(workers: int | None = None, scheduler: str | None = None) -> Executor:
+def make_executor(
+    workers: int | None = None, scheduler: str | None = None, wait_for_workers: float = NO_WORKERS_WAIT_S
+) -> Executor:
     """A process pool of ``workers`` (default: all cores, :class:`WorkerPool`); 1 worker runs
     in this process.
 
     ``scheduler``: the address of a Dask scheduler (e.g. ``tcp://10.0.0.5:8786``); the runs
-    go to its workers instead, and ``workers`` is ignored.
+    go to its workers instead, and ``workers`` is ignored. ``wait_for_workers`` [s]: how long
+    such a scheduler without workers is given to get one (``math.inf``: until one joins).
     """
     if scheduler is not None:
-        return DaskExecutor(scheduler)
+        return DaskExecutor(scheduler, wait_for_workers)
     if workers is None:
         workers = default_workers()
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
@@ -386,9 +285,13 @@ def execute_runs(
 
     On an interruption the tasks not yet started are cancelled and the workers of a
     :class:`WorkerPool` stopped; finished ones were handed to ``on_done`` already. A worker
-    that ends abruptly stops the pool: :class:`WorkerLost` names the items that were lost.
+    that ends abruptly stops the pool: :class:`WorkerLost` names the items that were lost. On
+    a Dask cluster, the same when the scheduler is lost, when every worker is gone for longer
+    than the executor's wait (its ``health_check``, asked while nothing finishes), or when a
+    run ends each worker that takes it.
     """
     futures: dict[Future, Any] = {}
+    health_check = getattr(executor, "health_check", None)  # a cluster: are there workers still?
     try:
         for item in sorted(items, key=lambda i: -cost(i)):
             future = executor.submit(task, item)
@@ -396,8 +299,13 @@ def execute_runs(
                 on_done(item, future.result())
             else:
                 futures[future] = item
-        for future in as_completed(futures):
-            on_done(futures[future], future.result())
+        waiting = set(futures)
+        while waiting:
+            done, waiting = wait(waiting, timeout=1.0, return_when=FIRST_COMPLETED)
+            for future in done:
+                on_done(futures[future], _result_of(future, futures[future]))
+            if health_check is not None and not done:
+                health_check()
     except BrokenProcessPool:
         lost = (
             [(_label(futures[f]), ending) for f, ending in executor.lost_tasks() if f in futures]
@@ -405,20 +313,34 @@ def execute_runs(
             else []
         )
         raise WorkerLost(_lost_text(lost), [label for label, _ in lost]) from None
-    except CancelledError as exc:
+    except (CancelledError, NoWorkersLeft) as exc:
         if not isinstance(executor, DaskExecutor):
             raise
-        # Dask cancels every task of a client whose scheduler is gone (the error says nothing)
         lost = [_label(item) for future, item in futures.items() if not (future.done() and not future.cancelled())]
-        detail = f": {exc}" if str(exc) else ""
-        raise WorkerLost(
-            f"the connection to the Dask scheduler {executor.address} was lost (the scheduler ended, or the network "
-            f"failed){detail}; {len(lost)} runs were not done",
-            lost,
-        ) from None
+        _cancel(futures, executor)
+        text = str(exc) if isinstance(exc, NoWorkersLeft) else executor.lost_text(exc)
+        raise WorkerLost(f"{text}; {len(lost)} runs were not done", lost) from None
     except BaseException:
-        for future in futures:
-            future.cancel()
-        if isinstance(executor, WorkerPool):
-            executor.stop_workers()
+        _cancel(futures, executor)
         raise
+
+
+def _cancel(futures: dict[Future, Any], executor: Executor) -> None:
+    for future in futures:
+        future.cancel()
+    if isinstance(executor, WorkerPool):
+        executor.stop_workers()
+
+
+def _result_of(future: Future, item: Any) -> Any:
+    """The future's result; a Dask ``KilledWorker`` (the run ended every worker that took it:
+    killed, out of memory, a crash) as a :class:`WorkerLost` naming the run."""
+    try:
+        return future.result()
+    except Exception as exc:
+        if type(exc).__name__ != "KilledWorker":
+            raise
+        raise WorkerLost(
+            f"run {_label(item)} ended each Dask worker that took it (killed, out of memory, or a crash; {exc})",
+            [_label(item)],
+        ) from None

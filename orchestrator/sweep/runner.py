@@ -9,10 +9,11 @@ from concurrent.futures import Executor
 from pathlib import Path
 from typing import Any
 
+from orchestrator.code_version import code_identity
 from orchestrator.files import WriteError, write_atomic
-from orchestrator.sweep.code_version import code_identity
+from orchestrator.sweep.dask_cluster import DaskExecutor
 from orchestrator.sweep.definition import RunSpec, Sweep, expand_runs
-from orchestrator.sweep.executors import DaskExecutor, WorkerLost, execute_runs, make_executor
+from orchestrator.sweep.executors import WorkerLost, execute_runs, make_executor
 from orchestrator.sweep.sent_files import with_sent_files
 from orchestrator.sweep.store import (
     folder_lock,
@@ -45,7 +46,7 @@ def execute_run(spec: RunSpec) -> dict[str, Any]:
         return {"summary": {**error, "computed_by": code_identity()}}
     if result.interrupted:
         raise KeyboardInterrupt
-    outcome: dict[str, Any] = {"summary": {**summary, "computed_by": code_identity()}}
+    outcome: dict[str, Any] = {"summary": summary}  # its computed_by: the code, the host, the FMUs
     if spec.keep_timeseries:
         outcome["time"] = result.time
         outcome["channels"] = result.channels

@@ -18,6 +18,7 @@ import numpy as np
 
 from orchestrator.files import write_atomic
 from orchestrator.scenario import Scenario, ScenarioError
+from orchestrator.sweep.dask_cluster import DaskExecutor
 from orchestrator.sweep.definition import (
     MAX_RUN_ID_CHARS,
     RunSpec,
@@ -29,7 +30,7 @@ from orchestrator.sweep.definition import (
     short_id,
     split_key,
 )
-from orchestrator.sweep.executors import DaskExecutor, WorkerLost, execute_runs, make_executor
+from orchestrator.sweep.executors import WorkerLost, execute_runs, make_executor
 from orchestrator.sweep.runner import _progress_bar, execute_run
 from orchestrator.sweep.sent_files import with_sent_files
 from orchestrator.sweep.store import (

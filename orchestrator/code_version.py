@@ -10,7 +10,7 @@ import socket
 from pathlib import Path
 from typing import Any
 
-PROJECT_ROOT = Path(__file__).resolve().parents[2]
+PROJECT_ROOT = Path(__file__).resolve().parents[1]
 SOURCE_FOLDERS = ("fmus", "orchestrator")  # what computes a run: the models, their FMUs and the engines
 SOURCE_SUFFIXES = (".py", ".c", ".h", ".csv")  # the code, and the data built into the FMUs (profiles)
 
@@ -24,17 +24,26 @@ def package_version() -> str:
         return "unknown"
 
 
+def source_digest(root: Path) -> str:
+    """SHA-256 (hex, 16 digits) of the names and bytes of every source file under
+    :data:`SOURCE_FOLDERS` of ``root`` (a checkout, or the installed package's folder)."""
+    digest = hashlib.sha256()
+    files = 0
+    for folder in SOURCE_FOLDERS:
+        for path in sorted((root / folder).rglob("*")):
+            if path.suffix in SOURCE_SUFFIXES and path.is_file() and "__pycache__" not in path.parts:
+                digest.update(path.relative_to(root).as_posix().encode() + b"\0")
+                digest.update(path.read_bytes() + b"\0")
+                files += 1
+    if not files:
+        raise RuntimeError(f"no source files under {root}/{{{','.join(SOURCE_FOLDERS)}}}: cannot tell which code runs")
+    return digest.hexdigest()[:16]
+
+
 @functools.cache
 def code_digest() -> str:
-    """SHA-256 (hex, 16 digits) of the names and bytes of every source file under
-    :data:`SOURCE_FOLDERS`, computed once per process (the code this process runs)."""
-    digest = hashlib.sha256()
-    for folder in SOURCE_FOLDERS:
-        for path in sorted((PROJECT_ROOT / folder).rglob("*")):
-            if path.suffix in SOURCE_SUFFIXES and path.is_file() and "__pycache__" not in path.parts:
-                digest.update(path.relative_to(PROJECT_ROOT).as_posix().encode() + b"\0")
-                digest.update(path.read_bytes() + b"\0")
-    return digest.hexdigest()[:16]
+    """:func:`source_digest` of the code this process runs, computed once per process."""
+    return source_digest(PROJECT_ROOT)
 
 
 def code_identity() -> dict[str, Any]:
