@@ -22,6 +22,12 @@ WARM_RUN_M = 2.0  # the short run that compiles the kernels: 2 m of the default 
 WARM_FOLDER = "warm"  # under fmus.maglev_fmu_support.cache_root(): the markers and their lock
 WARM_LOCK = ".warm.lock"
 
+WORK = {  # what the first run of a kind does
+    "monolithic": "compiling the model kernels",
+    "cosim-native": "building the FMUs",
+    "cosim-python": "building the FMUs and compiling their kernels",
+}
+
 _ready: set[str] = set()  # the kinds this process has made sure of
 
 
@@ -79,7 +85,7 @@ def ready_for(engine: str, fmus: str = "native", say: Callable[[str], None] = sa
             say(f"{kind}: compiled by another process of this machine (waited {time.perf_counter() - started:.1f} s)")
             _ready.add(kind)
             return False
-        say(f"{kind}: first run of this code on this machine: building the FMUs and compiling the kernels, once ...")
+        say(f"{kind}: first run of this code on this machine: {WORK.get(kind, WORK['monolithic'])}, once ...")
         try:
             warm_run(kind)
         except Exception as exc:  # noqa: BLE001 - the real run says what is wrong, in its words
