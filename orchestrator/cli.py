@@ -178,6 +178,17 @@ def _sweep_out(args: argparse.Namespace, definition: Any, stability: bool = Fals
     return prepare_output_dir(out)
 
 
+def _study_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The options ``maglev sweep`` and ``maglev stability`` share, as the API takes them."""
+    return {
+        "engine": args.engine,
+        "workers": args.workers,
+        "scheduler": args.scheduler,
+        "wait_for_workers": args.wait_for_workers,
+        "progress": not args.quiet,
+    }
+
+
 def cmd_sweep(args: argparse.Namespace) -> int:
     from orchestrator.sweep import load_sweep
 
@@ -186,16 +197,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if definition.bisect:
         print(f"maglev: note: {args.sweep}: [bisect] is for maglev stability; maglev sweep runs the grid only", file=sys.stderr)
     try:
-        table = _api().sweep(
-            definition,
-            out=out,
-            engine=args.engine,
-            workers=args.workers,
-            scheduler=args.scheduler,
-            wait_for_workers=args.wait_for_workers,
-            parquet=args.parquet,
-            progress=not args.quiet,
-        )
+        table = _api().sweep(definition, out=out, parquet=args.parquet, **_study_options(args))
     except KeyboardInterrupt:
         print(
             f"maglev: sweep {definition.name} interrupted; the runs done are in {out}/ (sweep.csv): running it again resumes",
@@ -216,15 +218,7 @@ def cmd_stability(args: argparse.Namespace) -> int:
     definition = load_sweep(args.sweep)
     out = _sweep_out(args, definition, stability=True)
     print(f"maglev: stability {definition.name}: {describe_scan(definition)}", file=sys.stderr)
-    table = _api().stability(
-        definition,
-        out=out,
-        engine=args.engine,
-        workers=args.workers,
-        scheduler=args.scheduler,
-        wait_for_workers=args.wait_for_workers,
-        progress=not args.quiet,
-    )
+    table = _api().stability(definition, out=out, **_study_options(args))
     key = parse_bisect(definition.bisect).key
     for case_id, row in table.iterrows():
         print(f"  {case_id}: {describe_case(row.to_dict(), key)}")
