@@ -3,7 +3,7 @@
 Run by hand, not in CI (timings depend on the machine and its load)::
 
     git worktree add /tmp/base 8c3c5d5
-    .venv/bin/python bench/bench_cpu_ab.py /tmp/base . [--rounds 6] [--length-m 250]
+    .venv/bin/python bench/bench_cpu_ab.py /tmp/base . [--rounds 6] [--length-m 250] [--fmus python]
 
 Each round runs, for each checkout in turn, a fresh process that does a short warm-up run
 and then three Gauss-Seidel runs of the Fig. 7 case shortened to ``--length-m`` and prints
@@ -26,6 +26,8 @@ sys.path.insert(0, sys.argv[1])
 from orchestrator.master import run_cosim
 from orchestrator.scenario import load_scenario
 sc = load_scenario(sys.argv[1] + "/scenarios/fig7_kimm02_300kmh.toml")
+if "fmus" in sc.values["cosim"]:  # a checkout with both kinds of FMUs (older ones have the Python FMUs only)
+    sc = sc.with_values(cosim={"fmus": sys.argv[3]})
 run_cosim(sc.with_values(run={"run_length_m": 20.0}), progress=False)
 sc = sc.with_values(run={"run_length_m": float(sys.argv[2])})
 best = float("inf")
@@ -37,9 +39,9 @@ print(best * 1e6)
 """
 
 
-def cpu_us_per_step(checkout: Path, length_m: float) -> float:
+def cpu_us_per_step(checkout: Path, length_m: float, fmus: str) -> float:
     out = subprocess.run(
-        [sys.executable, "-c", CHILD, str(checkout), repr(length_m)],
+        [sys.executable, "-c", CHILD, str(checkout), repr(length_m), fmus],
         capture_output=True,
         text=True,
         check=True,
@@ -54,12 +56,18 @@ def main() -> None:
     ap.add_argument("candidate", type=Path, help="checkout to compare with it")
     ap.add_argument("--rounds", type=int, default=6, help="alternating runs of each checkout")
     ap.add_argument("--length-m", type=float, default=250.0, help="run length of the Fig. 7 case [m]")
+    ap.add_argument(
+        "--fmus",
+        choices=["auto", "native", "python"],
+        default="auto",
+        help="which of our FMUs, in a checkout that has both kinds (older checkouts run their Python FMUs)",
+    )
     args = ap.parse_args()
     checkouts = [args.baseline.resolve(), args.candidate.resolve()]
     best = {c: float("inf") for c in checkouts}
     for n in range(args.rounds):
         for c in checkouts:
-            best[c] = min(best[c], cpu_us_per_step(c, args.length_m))
+            best[c] = min(best[c], cpu_us_per_step(c, args.length_m, args.fmus))
         print(f"round {n + 1}: " + ", ".join(f"{c.name} {best[c]:.1f}" for c in checkouts), file=sys.stderr)
     base, cand = (best[c] for c in checkouts)
     print(f"baseline  {checkouts[0]}: {base:.1f} us CPU per macro step")
