@@ -187,7 +187,7 @@ def test_a_rebuilt_fmu_with_the_same_guid_is_run_again(tmp_path: Path) -> None:
 def test_fingerprints_of_our_controllers_follow_their_fmus_sources(monkeypatch: pytest.MonkeyPatch, c_fmu: Path) -> None:
     """UTM-01's and the PID's FMUs are built from the project's sources: a co-simulation's
     fingerprint changes with them; a monolithic run's does not (no FMU runs) and stays what it
-    was; a co-simulation stored before fingerprints knew the FMU's content is kept."""
+    was; only the fingerprint of the run itself is accepted (not the same values without the FMU's content)."""
     from orchestrator.sweep import make_spec
 
     point = {"run.speed_kmh": 300.0}
@@ -195,7 +195,7 @@ def test_fingerprints_of_our_controllers_follow_their_fmus_sources(monkeypatch: 
         cosim = make_spec(short(cosim={"controller_fmu": controller}), point, "cosim", False)
         mono = make_spec(short(cosim={"controller_fmu": controller}), point, "monolithic", False)
         now, legacy = cosim.fingerprint, cosim._hash([])
-        assert now != legacy and cosim.accepts(legacy) and cosim.accepts(now)
+        assert now != legacy and not cosim.accepts(legacy) and cosim.accepts(now)
         assert mono.fingerprint == mono._hash([])  # as before: the fingerprint of the values, engine and outputs
         monkeypatch.setattr(choice, "builtin_sources_sha256", lambda model: "0" * 64)  # a source changed
         assert cosim.fingerprint != now and mono.fingerprint == mono._hash([])

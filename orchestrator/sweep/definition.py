@@ -79,13 +79,9 @@ class RunSpec:
         return content_id(given, Path(self.base_dir), self.engine)
 
     def accepts(self, stored_fingerprint: str | None) -> bool:
-        """True if a stored result with ``stored_fingerprint`` is this run's. A co-simulation of
-        UTM-01 or the PID stored before fingerprints held the FMU's content (the same hash
-        without it) is kept: its FMU is ours, built from the project's sources."""
-        if stored_fingerprint == self.fingerprint:
-            return True
-        content = self.controller_content
-        return content is not None and content.startswith("sources:") and stored_fingerprint == self._hash([])
+        """True if a stored result with ``stored_fingerprint`` is this run's (the same
+        fingerprint: results of other code, values or controller are computed again)."""
+        return stored_fingerprint == self.fingerprint
 
     def _hash(self, extra: list[str]) -> str:
         from orchestrator.sweep.sent_files import file_sha256, named_files
