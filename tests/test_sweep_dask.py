@@ -449,3 +449,33 @@ def test_maglev_worker_starts_one_single_thread_process_per_core_that_runs_a_swe
         for process in processes:  # the worker's nannies and processes are in its session
             os.killpg(process.pid, signal.SIGKILL)
             process.wait(timeout=30)
+
+
+CRASHING_RUNS = """
+import os
+from orchestrator import engines
+engines.run = lambda *args, **kwargs: os._exit(1)  # every run ends its worker process (as a crash would)
+"""
+
+
+def test_a_run_that_ends_every_worker_that_takes_it_stops_the_sweep_naming_it(tmp_path: Path) -> None:
+    """Dask gives a run whose worker died to another worker, a few times (its nanny restarts
+    the worker); a run that ends each of them stops the sweep with its name, not a bare
+    ``KilledWorker``, and nothing is stored for it."""
+    from orchestrator.sweep import WorkerLost
+
+    (tmp_path / "crash.py").write_text(CRASHING_RUNS)
+    sweep = sweep_from_dict({**SWEEP, "grid": {"run.speed_kmh": [150.0]}}, name="crashing", base_dir=tmp_path)
+    options = {"threads_per_worker": 1, "processes": True, "dashboard_address": None}
+    with dask.config.set({"distributed.scheduler.allowed-failures": 1}):
+        with distributed.LocalCluster(n_workers=1, preload=[str(tmp_path / "crash.py")], **options) as cluster:
+            executor = make_executor(scheduler=cluster.scheduler_address)
+            try:
+                with pytest.raises(WorkerLost) as lost:
+                    run_sweep(sweep, tmp_path / "out", engine="monolithic", executor=executor, progress=False)
+            finally:
+                executor.shutdown(wait=False)
+    [run_id] = lost.value.lost
+    message = str(lost.value)
+    assert f"run {run_id} ended each Dask worker that took it" in message and "running the sweep again runs all 1" in message
+    assert not list((tmp_path / "out").glob("runs/*/summary.json"))
