@@ -479,3 +479,13 @@ def test_a_run_that_ends_every_worker_that_takes_it_stops_the_sweep_naming_it(tm
     message = str(lost.value)
     assert f"run {run_id} ended each Dask worker that took it" in message and "running the sweep again runs all 1" in message
     assert not list((tmp_path / "out").glob("runs/*/summary.json"))
+
+
+@pytest.mark.parametrize("given", ["abc", "-1", "nan"])
+def test_a_wrong_wait_for_workers_is_refused_naming_it(given: str, capsys) -> None:
+    from orchestrator.cli import main
+
+    with pytest.raises(SystemExit) as ended:
+        main(["sweep", "x.toml", "--scheduler", "tcp://127.0.0.1:1", "--wait-for-workers", given])
+    err = capsys.readouterr().err
+    assert ended.value.code == 2 and f"--wait-for-workers: '{given}'" in err and "seconds >= 0, or forever" in err, err
