@@ -66,8 +66,13 @@ def ready_for(engine: str, fmus: str = "native", say: Callable[[str], None] = sa
     their FMUs built on this machine: done at once when it is (a file test), else done here or
     waited for while another process does it. True if this call did the work. A short run
     that fails is not retried in this process: the real run then says what is wrong."""
+    from fmus.maglev_fmu_support import JIT_ENABLED
+
     kind = run_kind(engine, fmus)
     if kind in _ready:
+        return False
+    if kind.startswith("monolithic") and not JIT_ENABLED:  # plain numpy (MAGLEV_JIT=0, no numba): nothing to compile
+        _ready.add(kind)
         return False
     try:
         done = marker(kind)
