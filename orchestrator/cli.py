@@ -233,7 +233,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
     import os
 
     from orchestrator.scenario import default_scenario
-    from orchestrator.sweep.dask_cluster import worker_command
+    from orchestrator.sweep.dask_cluster import SchedulerUnreachable, probe_scheduler, worker_command
     from orchestrator.sweep.executors import default_workers
     from orchestrator.system import fmu_kind
     from orchestrator.warm import marker, ready_for, run_kind
@@ -254,6 +254,10 @@ def cmd_worker(args: argparse.Namespace) -> int:
         import distributed  # noqa: F401
     except ImportError:
         raise ScenarioError("maglev worker needs Dask: pip install 'maglev-cosim[dask]'") from None
+    try:
+        probe_scheduler(args.address)  # a web server (the dashboard port) is refused at once
+    except SchedulerUnreachable as exc:  # not started yet, perhaps: Dask's worker keeps trying
+        print(f"maglev: note: {exc}; the workers keep trying to connect (Ctrl-C stops)", file=sys.stderr)
     command = worker_command(args.address, args.nworkers or default_workers())
     print(f"maglev: starting {' '.join(command)}", file=sys.stderr, flush=True)
     os.execv(command[0], command)

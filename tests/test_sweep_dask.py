@@ -419,6 +419,17 @@ def test_maglev_worker_starts_one_single_thread_process_per_core_that_runs_a_swe
     from orchestrator.cli import main
 
     assert main(["worker"]) == 2 and "the scheduler's address is missing" in capsys.readouterr().err
+    import http.server
+    import threading
+
+    web = http.server.ThreadingHTTPServer(("127.0.0.1", 0), http.server.SimpleHTTPRequestHandler)
+    threading.Thread(target=web.serve_forever, daemon=True).start()
+    try:  # a web server (the dashboard port) is refused before any worker starts
+        assert main(["worker", f"tcp://127.0.0.1:{web.server_port}", "--warm-only"]) == 0  # warming needs no address
+        assert main(["worker", f"tcp://127.0.0.1:{web.server_port}"]) == 2
+    finally:
+        web.shutdown()
+    assert "not as a Dask scheduler" in capsys.readouterr().err
     info = tmp_path / "scheduler.json"
     quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
     scheduler = [DASK, "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard", "--scheduler-file", info]

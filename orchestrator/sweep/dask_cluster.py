@@ -40,6 +40,10 @@ def say_on_stderr(text: str) -> None:
     print(f"maglev: {text}", file=sys.stderr, flush=True)
 
 
+class SchedulerUnreachable(ScenarioError):
+    """Nothing answers at the scheduler's address (not started yet, a wrong host or port)."""
+
+
 def probe_scheduler(address: str) -> None:
     """A ScenarioError at once, instead of a wait without end, when ``address`` (tcp) answers
     but not as a Dask scheduler: a Dask scheduler sends its handshake (a length-prefixed frame)
@@ -61,7 +65,7 @@ def probe_scheduler(address: str) -> None:
     except TimeoutError:
         first = b""
     except OSError as exc:
-        raise ScenarioError(f"--scheduler {address!r}: cannot reach the Dask scheduler: {exc}") from None
+        raise SchedulerUnreachable(f"--scheduler {address!r}: cannot reach the Dask scheduler: {exc}") from None
     frame_length = int.from_bytes(first[:8], "little") if len(first) >= 8 else 0
     if not 0 < frame_length < 2**30:
         heard = f"it sent {first[:16]!r}" if first else f"it sent nothing in {SCHEDULER_FIRST_BYTES_S:g} s"
