@@ -236,7 +236,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
     from orchestrator.sweep.dask_cluster import SchedulerUnreachable, probe_scheduler, worker_command
     from orchestrator.sweep.executors import default_workers
     from orchestrator.system import fmu_kind
-    from orchestrator.warm import marker, ready_for, run_kind
+    from orchestrator.warm import marker, ready_for, run_kind, say_on_stderr
 
     kinds = []
     for engine in args.engine or ["cosim", "monolithic"]:
@@ -245,7 +245,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
         kinds.append((engine, fmus))
     for engine, fmus in kinds:
         if not ready_for(engine, fmus) and marker(run_kind(engine, fmus)).is_file():
-            print(f"maglev: {run_kind(engine, fmus)}: ready (compiled and built before)", file=sys.stderr)
+            say_on_stderr(f"{run_kind(engine, fmus)}: ready (compiled and built before)")
     if args.warm_only:
         return EXIT_OK
     if args.address is None:
@@ -257,9 +257,9 @@ def cmd_worker(args: argparse.Namespace) -> int:
     try:
         probe_scheduler(args.address)  # a web server (the dashboard port) is refused at once
     except SchedulerUnreachable as exc:  # not started yet, perhaps: Dask's worker keeps trying
-        print(f"maglev: note: {exc}; the workers keep trying to connect (Ctrl-C stops)", file=sys.stderr)
+        say_on_stderr(f"note: {exc}; the workers keep trying to connect (Ctrl-C stops)")
     command = worker_command(args.address, args.nworkers or default_workers())
-    print(f"maglev: starting {' '.join(command)}", file=sys.stderr, flush=True)
+    say_on_stderr(f"starting {' '.join(command)}")
     os.execv(command[0], command)
     return EXIT_ERROR  # not reached
 

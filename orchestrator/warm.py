@@ -32,6 +32,7 @@ _ready: set[str] = set()  # the kinds this process has made sure of
 
 
 def say_on_stderr(text: str) -> None:
+    """``maglev: text`` on stderr, at once (what the user is told while a command works)."""
     print(f"maglev: {text}", file=sys.stderr, flush=True)
 
 

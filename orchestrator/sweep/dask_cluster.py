@@ -29,15 +29,12 @@ from typing import Any
 
 from orchestrator.code_version import code_identity, describe
 from orchestrator.scenario import ScenarioError
+from orchestrator.warm import say_on_stderr
 
 SCHEDULER_CONNECT_S = 10.0  # how long a Dask scheduler is given to answer
 SCHEDULER_FIRST_BYTES_S = 5.0  # a Dask scheduler greets a new connection at once; other servers wait for a request
 NO_WORKERS_WAIT_S = 10.0  # the short wait for a worker, after which the user is told (and, by default, the sweep stops)
 HEALTH_CHECK_S = 2.0  # how often a waiting sweep asks the scheduler for its workers
-
-
-def say_on_stderr(text: str) -> None:
-    print(f"maglev: {text}", file=sys.stderr, flush=True)
 
 
 class SchedulerUnreachable(ScenarioError):
