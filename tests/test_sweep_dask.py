@@ -80,6 +80,51 @@ def test_unreachable_scheduler_is_a_clear_error() -> None:
         make_executor(scheduler="tcp://127.0.0.1:9")
 
 
+QUIET = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
+
+
+def start_scheduler(folder: Path, **popen) -> tuple[subprocess.Popen, Path]:
+    """A ``dask scheduler`` process on a free port of this machine, and the file it writes its address to."""
+    info = folder / "scheduler.json"
+    command = [DASK, "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard", "--scheduler-file", info]
+    return subprocess.Popen(command, cwd=folder, **QUIET, **popen), info
+
+
+def scheduler_address(info: Path) -> str:
+    """The address in the scheduler's file, once it is written."""
+    deadline = time.monotonic() + 60
+    while not info.is_file() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    return json.loads(info.read_text())["address"]
+
+
+@contextmanager
+def web_server() -> Iterator[str]:
+    """A web server on a free port of this machine (as the Dask dashboard is): its tcp:// address."""
+    import http.server
+    import threading
+
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), http.server.SimpleHTTPRequestHandler)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        yield f"tcp://127.0.0.1:{server.server_port}"
+    finally:
+        server.shutdown()
+
+
+def kill_after_first_run(out: Path, process: subprocess.Popen) -> None:
+    """``kill -9`` of ``process`` once the first run of the sweep into ``out`` is stored (in a thread)."""
+    import threading
+
+    def kill() -> None:
+        deadline = time.monotonic() + 120
+        while not list(out.glob("runs/*/summary.json")) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        process.kill()
+
+    threading.Thread(target=kill, daemon=True).start()
+
+
 @contextmanager
 def started_cluster(tmp_path: Path, workers: int = 2) -> Iterator[tuple[str, Path, list[subprocess.Popen]]]:
     """A scheduler and ``workers`` worker processes, each in its own working folder and HOME,
@@ -89,11 +134,9 @@ def started_cluster(tmp_path: Path, workers: int = 2) -> Iterator[tuple[str, Pat
     client.mkdir()
     (tmp_path / "hide.py").write_text(HIDE_FOLDER)
     started: list[subprocess.Popen] = []
-    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
     try:
-        info = tmp_path / "scheduler.json"
-        scheduler = [DASK, "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard", "--scheduler-file", info]
-        started.append(subprocess.Popen(scheduler, cwd=tmp_path, **quiet))
+        scheduler, info = start_scheduler(tmp_path)
+        started.append(scheduler)
         for n in range(1, workers + 1):
             home = tmp_path / f"worker{n}"
             home.mkdir()
@@ -101,11 +144,8 @@ def started_cluster(tmp_path: Path, workers: int = 2) -> Iterator[tuple[str, Pat
             # this machine's compiled kernels (a cold worker compiles them first, for a minute)
             env["XDG_CACHE_HOME"] = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
             worker = [DASK, "worker", "--scheduler-file", info, "--nthreads", "1", "--no-nanny", "--no-dashboard"]
-            started.append(subprocess.Popen([*worker, "--preload", tmp_path / "hide.py"], cwd=home, env=env, **quiet))
-        deadline = time.monotonic() + 60
-        while not info.is_file() and time.monotonic() < deadline:
-            time.sleep(0.1)
-        address = json.loads(info.read_text())["address"]
+            started.append(subprocess.Popen([*worker, "--preload", tmp_path / "hide.py"], cwd=home, env=env, **QUIET))
+        address = scheduler_address(info)
         with distributed.Client(address, timeout=30) as c:
             c.wait_for_workers(workers, timeout=60)
         yield address, client, started
@@ -255,22 +295,15 @@ def test_a_worker_running_other_code_is_refused_naming_both(tmp_path: Path, monk
 
 def test_an_address_that_is_not_a_dask_scheduler_exits_2_at_once(tmp_path: Path, capsys, monkeypatch: pytest.MonkeyPatch) -> None:
     """A web server (the dashboard port, a typo away) is told apart in seconds, not waited on forever."""
-    import http.server
-    import threading
-
     from orchestrator.cli import main
     from orchestrator.sweep import dask_cluster
 
     monkeypatch.setattr(dask_cluster, "SCHEDULER_FIRST_BYTES_S", 1.0)
 
-    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), http.server.SimpleHTTPRequestHandler)
-    threading.Thread(target=server.serve_forever, daemon=True).start()
     (tmp_path / "small.toml").write_text('[grid]\n"run.speed_kmh" = [150.0, 300.0]\n')
     started = time.monotonic()
-    try:
-        code = main(["sweep", str(tmp_path / "small.toml"), "--scheduler", f"tcp://127.0.0.1:{server.server_port}", "--quiet"])
-    finally:
-        server.shutdown()
+    with web_server() as address:
+        code = main(["sweep", str(tmp_path / "small.toml"), "--scheduler", address, "--quiet"])
     err = capsys.readouterr().err
     assert code == 2 and "not as a Dask scheduler" in err and "it sent nothing in 1 s" in err, err
     assert time.monotonic() - started < 10
@@ -315,22 +348,13 @@ def test_waiting_for_workers_as_the_user_chose(monkeypatch: pytest.MonkeyPatch) 
 
 
 def test_a_scheduler_lost_mid_sweep_says_what_was_done_and_a_rerun_resumes(tmp_path: Path) -> None:
-    import threading
-
     from orchestrator.sweep import WorkerLost
 
     data = {**SWEEP, "grid": {"run.speed_kmh": [100.0, 150.0, 200.0, 250.0, 300.0, 350.0]}}
     with started_cluster(tmp_path, workers=1) as (address, client, processes):
         sweep = sweep_from_dict(data, name="lost", base_dir=client)
         out = tmp_path / "out"
-
-        def end_the_scheduler_after_a_run() -> None:
-            deadline = time.monotonic() + 60
-            while not list(out.glob("runs/*/summary.json")) and time.monotonic() < deadline:
-                time.sleep(0.02)
-            processes[0].kill()
-
-        threading.Thread(target=end_the_scheduler_after_a_run, daemon=True).start()
+        kill_after_first_run(out, processes[0])  # the scheduler
         cluster = make_executor(scheduler=address)
         with pytest.raises(WorkerLost) as lost:
             try:
@@ -350,19 +374,6 @@ LONGER = {  # runs of about a second each, so that a worker can be killed in the
     "scenario": {"run": {"run_length_m": 150.0}, "guideway": {"n_spans": 8, "monitor_span": 4}},
     "grid": {"run.speed_kmh": [150.0, 200.0, 250.0, 300.0, 350.0, 400.0]},
 }
-
-
-def kill_after_first_run(out: Path, process: subprocess.Popen) -> None:
-    """``kill -9`` of ``process`` once the first run of the sweep into ``out`` is stored (in a thread)."""
-    import threading
-
-    def kill() -> None:
-        deadline = time.monotonic() + 120
-        while not list(out.glob("runs/*/summary.json")) and time.monotonic() < deadline:
-            time.sleep(0.02)
-        process.kill()
-
-    threading.Thread(target=kill, daemon=True).start()
 
 
 def test_a_worker_killed_mid_sweep_the_other_finishes_it(tmp_path: Path) -> None:
@@ -419,26 +430,14 @@ def test_maglev_worker_starts_one_single_thread_process_per_core_that_runs_a_swe
     from orchestrator.cli import main
 
     assert main(["worker"]) == 2 and "the scheduler's address is missing" in capsys.readouterr().err
-    import http.server
-    import threading
-
-    web = http.server.ThreadingHTTPServer(("127.0.0.1", 0), http.server.SimpleHTTPRequestHandler)
-    threading.Thread(target=web.serve_forever, daemon=True).start()
-    try:  # a web server (the dashboard port) is refused before any worker starts
-        assert main(["worker", f"tcp://127.0.0.1:{web.server_port}", "--warm-only"]) == 0  # warming needs no address
-        assert main(["worker", f"tcp://127.0.0.1:{web.server_port}"]) == 2
-    finally:
-        web.shutdown()
+    with web_server() as web:  # a web server (the dashboard port) is refused before any worker starts
+        assert main(["worker", web, "--warm-only"]) == 0  # warming needs no address
+        assert main(["worker", web]) == 2
     assert "not as a Dask scheduler" in capsys.readouterr().err
-    info = tmp_path / "scheduler.json"
-    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
-    scheduler = [DASK, "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard", "--scheduler-file", info]
-    processes = [subprocess.Popen(scheduler, cwd=tmp_path, start_new_session=True, **quiet)]
+    scheduler, info = start_scheduler(tmp_path, start_new_session=True)
+    processes = [scheduler]
     try:
-        deadline = time.monotonic() + 60
-        while not info.is_file() and time.monotonic() < deadline:
-            time.sleep(0.1)
-        address = json.loads(info.read_text())["address"]
+        address = scheduler_address(info)
         maglev = Path(sys.executable).with_name("maglev")
         log = (tmp_path / "worker.log").open("w")
         processes.append(
