@@ -377,18 +377,11 @@ def _rewritten(fmu: Path, out: Path, transform) -> Path:
 
 
 def test_check_finds_wrong_units_and_undeclared_feedthrough(example_fmu: Path, tmp_path: Path) -> None:
-    def millimetres(root: ET.Element) -> None:
-        unit = ET.SubElement(root.find("UnitDefinitions"), "Unit", name="mm")
-        ET.SubElement(unit, "BaseUnit", m="1", factor="0.001")
-        for sv in root.find("ModelVariables"):
-            if sv.get("name").startswith("gap["):
-                sv[0].set("unit", "mm")
-
     def no_feedthrough(root: ET.Element) -> None:
         for unknown in root.find("ModelStructure/Outputs"):
             unknown.set("dependencies", "")
 
-    report = check_controller(_rewritten(example_fmu, tmp_path / "mm.fmu", millimetres))
+    report = check_controller(_rewritten(example_fmu, tmp_path / "mm.fmu", _gaps_in_millimetres))
     units = next(i for i in report.items if i.name == "units")
     assert units.verdict == "fail" and "gap[1..8]: unit 'mm' is 0.001 m" in units.details[0] and report.exit_code == 2
     report = check_controller(_rewritten(example_fmu, tmp_path / "stale.fmu", no_feedthrough))

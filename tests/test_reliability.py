@@ -318,13 +318,18 @@ def folder_bytes(folder: Path) -> dict[str, bytes]:
     return {p.name: p.read_bytes() for p in sorted(folder.iterdir())}
 
 
-def test_an_interrupted_run_into_an_earlier_runs_folder_leaves_that_run_intact(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys
-) -> None:
+def an_earlier_run(tmp_path: Path) -> tuple[Path, Path, dict[str, bytes]]:
+    """A nonlinear run of SHORT into ``tmp_path / "o"``: (scenario file, folder, its files' bytes)."""
     scenario = write(tmp_path, "s.toml", SHORT)
     out = tmp_path / "o"
     assert main(["run", str(scenario), "--engine", "monolithic", "--out", str(out), "--quiet"]) == EXIT_OK
-    earlier = folder_bytes(out)
+    return scenario, out, folder_bytes(out)
+
+
+def test_an_interrupted_run_into_an_earlier_runs_folder_leaves_that_run_intact(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys
+) -> None:
+    scenario, out, earlier = an_earlier_run(tmp_path)
 
     def ctrl_c(*args, **kwargs) -> None:
         raise KeyboardInterrupt
@@ -434,10 +439,7 @@ def test_a_full_disk_names_the_file_and_the_folder_and_says_what_was_kept(
 
     from orchestrator import files
 
-    scenario = write(tmp_path, "s.toml", SHORT)
-    out = tmp_path / "o"
-    assert main(["run", str(scenario), "--engine", "monolithic", "--out", str(out), "--quiet"]) == EXIT_OK
-    earlier = folder_bytes(out)
+    scenario, out, earlier = an_earlier_run(tmp_path)
     real = files._write_new_file
 
     def full_at_the_plot(path: Path, data: bytes) -> None:
