@@ -208,6 +208,25 @@ def test_a_profile_file_and_a_users_fmu_travel_with_the_runs(cluster_without_the
     assert moved.fingerprint != spec.fingerprint
 
 
+def test_the_task_sent_with_every_run_holds_each_file_once(tmp_path: Path) -> None:
+    """Dask sends the task with each run: a file that 20 runs name is in it once, not 20 times."""
+    import pickle
+
+    from orchestrator.sweep import expand_runs
+    from orchestrator.sweep.runner import execute_run
+    from orchestrator.sweep.sent_files import with_sent_files
+
+    (tmp_path / "profile.csv").write_text("x_m,z_r_mm\n" + "".join(f"{i},{0.001 * i:.6f}\n" for i in range(10000)))
+    size = (tmp_path / "profile.csv").stat().st_size
+    data = {
+        "scenario": {**SWEEP["scenario"], "irregularity": {"file": "profile.csv"}},
+        "grid": {"run.speed_kmh": [100.0 + 10 * n for n in range(20)]},
+    }
+    specs = expand_runs(sweep_from_dict(data, name="one_file", base_dir=tmp_path), "monolithic")
+    task = with_sent_files(execute_run, specs)
+    assert len(specs) == 20 and size < len(pickle.dumps(task)) < 1.5 * size
+
+
 def _example_fmu(folder: Path) -> Path:
     from orchestrator.cli import EXIT_OK, main
 

@@ -45,15 +45,21 @@ def named_files(values: dict[str, Any], base_dir: Path) -> dict[tuple[str, str],
     return found
 
 
-def pack(values: dict[str, Any], base_dir: Path) -> dict[tuple[str, str], SentFile]:
-    """The files ``values`` name, read whole (in the client, before the runs are sent)."""
+def pack(
+    values: dict[str, Any], base_dir: Path, read: dict[Path, SentFile] | None = None
+) -> dict[tuple[str, str], SentFile]:
+    """The files ``values`` name, read whole (in the client, before the runs are sent);
+    ``read``: the files read before (path -> file), each read once for all the runs."""
+    read = {} if read is None else read
     packed = {}
     for (section, key), path in named_files(values, base_dir).items():
-        try:
-            data = path.read_bytes()
-        except OSError as exc:
-            raise ScenarioError(f"[{section}] {key} = {values[section][key]!r}: cannot read {path}: {exc}") from None
-        packed[(section, key)] = SentFile(path.name, hashlib.sha256(data).hexdigest(), data)
+        if path not in read:
+            try:
+                data = path.read_bytes()
+            except OSError as exc:
+                raise ScenarioError(f"[{section}] {key} = {values[section][key]!r}: cannot read {path}: {exc}") from None
+            read[path] = SentFile(path.name, hashlib.sha256(data).hexdigest(), data)
+        packed[(section, key)] = read[path]
     return packed
 
 
@@ -94,16 +100,19 @@ class WithSentFiles:
     """A task (``task(item)``) whose item's scenario files are sent along (picklable): in the
     worker, the item's paths are replaced by the unpacked copies before ``task`` runs. The
     item is a :class:`~orchestrator.sweep.definition.RunSpec` (``scenario_values``) or a
-    stability case (``base_values``)."""
+    stability case (``base_values``). The task goes with every item, so each distinct file is
+    in it once (``contents``), and the items name theirs by sha256 (``files``)."""
 
     task: Any
-    files: dict[str, dict[tuple[str, str], SentFile]]  # item label -> its files
+    files: dict[str, dict[tuple[str, str], str]]  # item label -> (section, key) -> sha256 of the file it names
+    contents: dict[str, SentFile]  # sha256 -> the file
 
     def __call__(self, item: Any) -> Any:
-        files = self.files.get(item_label(item), {})
-        if files:
+        named = self.files.get(item_label(item), {})
+        if named:
             field = "scenario_values" if hasattr(item, "scenario_values") else "base_values"
-            item = dataclasses.replace(item, **{field: unpacked_values(getattr(item, field), files)})
+            sent = {where: self.contents[sha256] for where, sha256 in named.items()}
+            item = dataclasses.replace(item, **{field: unpacked_values(getattr(item, field), sent)})
         return self.task(item)
 
 
@@ -113,10 +122,11 @@ def item_label(item: Any) -> str:
 
 def with_sent_files(task: Any, items: list[Any]) -> WithSentFiles:
     """``task`` wrapped so that every item's files go with it (read here, once per file)."""
+    read: dict[Path, SentFile] = {}
     files = {}
     for item in items:
         values = getattr(item, "scenario_values", None) or getattr(item, "base_values", {})
-        packed = pack(values, Path(item.base_dir))
+        packed = pack(values, Path(item.base_dir), read)
         if packed:
-            files[item_label(item)] = packed
-    return WithSentFiles(task, files)
+            files[item_label(item)] = {where: file.sha256 for where, file in packed.items()}
+    return WithSentFiles(task, files, {file.sha256: file for file in read.values()})
