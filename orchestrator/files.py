@@ -21,6 +21,7 @@ option and the path, not a lost run.
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import os
@@ -46,6 +47,21 @@ class WriteError(OSError):
     def with_note(self, note: str) -> WriteError:
         """The same error, its message followed by ``note`` (what a caller knows was kept)."""
         return WriteError(f"{self.message}; {note}", OSError(self.errno, self.strerror), Path(self.filename))
+
+
+_FILE_HASHES: dict[tuple, str] = {}  # the stat of a file -> the SHA-256 of its bytes
+
+
+def file_sha256(path: Path) -> str:
+    """The SHA-256 (hex) of a file's bytes, hashed once per version of the file: the cache key
+    holds the change time, which any write or rename of the file moves, even a copy that keeps
+    the modification time."""
+    path = Path(path)
+    stat = path.stat()
+    key = (str(path.resolve()), stat.st_size, stat.st_mtime_ns, stat.st_ctime_ns, stat.st_ino)
+    if key not in _FILE_HASHES:
+        _FILE_HASHES[key] = hashlib.sha256(path.read_bytes()).hexdigest()
+    return _FILE_HASHES[key]
 
 
 def _temporary_name(path: Path) -> Path:

@@ -105,21 +105,17 @@ def model_parameters(model: ControllerModel) -> dict[str, Parameter]:
 
 
 # --- what identifies an FMU: its content ------------------------------------------------------
-_HASHES: dict[tuple, str] = {}  # the stat of a file (or of the sources of our FMU) -> its SHA-256
+_HASHES: dict[tuple, str] = {}  # the stat of the sources of our FMU -> their SHA-256
 _DESCRIPTIONS: dict[str, Any] = {}  # SHA-256 of the file -> its model description
 
 
 def fmu_sha256(path: Path) -> str:
     """The SHA-256 (hex) of the FMU file's bytes: what identifies a user's FMU wherever the
     project fingerprints or caches by FMU (a GUID does not: hand-written FMUs and some tools
-    keep it between builds). Hashed once per file version: the cache key holds the change
-    time, which any write or rename of the file moves, even a copy that keeps the
-    modification time."""
-    stat = path.stat()
-    key = (str(path.resolve()), stat.st_size, stat.st_mtime_ns, stat.st_ctime_ns, stat.st_ino)
-    if key not in _HASHES:
-        _HASHES[key] = hashlib.sha256(path.read_bytes()).hexdigest()
-    return _HASHES[key]
+    keep it between builds). Hashed once per file version (:func:`orchestrator.files.file_sha256`)."""
+    from orchestrator.files import file_sha256
+
+    return file_sha256(path)
 
 
 def builtin_sources_sha256(model: ControllerModel) -> str:

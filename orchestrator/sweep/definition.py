@@ -84,7 +84,8 @@ class RunSpec:
         return stored_fingerprint == self.fingerprint
 
     def _hash(self, extra: list[str]) -> str:
-        from orchestrator.sweep.sent_files import file_sha256, named_files
+        from orchestrator.files import file_sha256
+        from orchestrator.sweep.sent_files import named_files
 
         values = {s: dict(t) if isinstance(t, dict) else t for s, t in self.scenario_values.items()}
         # a file a scenario names counts by its content, wherever it lies (a worker's cache, a copy)

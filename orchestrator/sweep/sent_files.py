@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from orchestrator.files import file_sha256
 from orchestrator.scenario import ScenarioError
 
 # (section, key) of the scenario values that name a file, relative to the scenario's base_dir
@@ -27,10 +28,6 @@ class SentFile:
     name: str
     sha256: str
     data: bytes
-
-
-def file_sha256(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def named_files(values: dict[str, Any], base_dir: Path) -> dict[tuple[str, str], Path]:
