@@ -269,7 +269,8 @@ def _lost_text(lost: list[tuple[str, str | None]]) -> str:
     return text
 
 
-def _label(item: Any) -> str:
+def item_label(item: Any) -> str:
+    """How a run (``run_id``) or a stability case (``case_id``) is named in messages and maps."""
     return str(getattr(item, "run_id", None) or getattr(item, "case_id", None) or item)
 
 
@@ -308,7 +309,7 @@ def execute_runs(
                 health_check()
     except BrokenProcessPool:
         lost = (
-            [(_label(futures[f]), ending) for f, ending in executor.lost_tasks() if f in futures]
+            [(item_label(futures[f]), ending) for f, ending in executor.lost_tasks() if f in futures]
             if isinstance(executor, WorkerPool)
             else []
         )
@@ -316,7 +317,7 @@ def execute_runs(
     except (CancelledError, NoWorkersLeft) as exc:
         if not isinstance(executor, DaskExecutor):
             raise
-        lost = [_label(item) for future, item in futures.items() if not (future.done() and not future.cancelled())]
+        lost = [item_label(item) for future, item in futures.items() if not (future.done() and not future.cancelled())]
         _cancel(futures, executor)
         text = str(exc) if isinstance(exc, NoWorkersLeft) else executor.lost_text(exc)
         raise WorkerLost(f"{text}; {len(lost)} runs were not done", lost) from None
@@ -341,6 +342,6 @@ def _result_of(future: Future, item: Any) -> Any:
         if type(exc).__name__ != "KilledWorker":
             raise
         raise WorkerLost(
-            f"run {_label(item)} ended each Dask worker that took it (killed, out of memory, or a crash; {exc})",
-            [_label(item)],
+            f"run {item_label(item)} ended each Dask worker that took it (killed, out of memory, or a crash; {exc})",
+            [item_label(item)],
         ) from None

@@ -14,6 +14,7 @@ from typing import Any
 
 from orchestrator.files import file_sha256
 from orchestrator.scenario import ScenarioError
+from orchestrator.sweep.executors import item_label
 
 # (section, key) of the scenario values that name a file, relative to the scenario's base_dir
 FILE_KEYS = (("irregularity", "file"), ("cosim", "controller_fmu"))
@@ -111,10 +112,6 @@ class WithSentFiles:
             sent = {where: self.contents[sha256] for where, sha256 in named.items()}
             item = dataclasses.replace(item, **{field: unpacked_values(getattr(item, field), sent)})
         return self.task(item)
-
-
-def item_label(item: Any) -> str:
-    return str(getattr(item, "run_id", None) or getattr(item, "case_id", None))
 
 
 def with_sent_files(task: Any, items: list[Any]) -> WithSentFiles:
