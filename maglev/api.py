@@ -225,14 +225,16 @@ def _sweep_of(path_or_grid: Any, base: Scenario | PathLike | None, zipped: dict 
     raise ScenarioError(f"expected a sweep file or a grid {{'section.key': [values]}}, got {path_or_grid!r}")
 
 
-def _executor(workers: int | None, scheduler: str | None, wait_for_workers: float):
+def _executor(workers: int | None, scheduler: str | None, wait_for_workers: float | None):
     from orchestrator.sweep import make_executor
 
     return make_executor(workers, scheduler, wait_for_workers)
 
 
 @contextmanager
-def _study_folder(out: PathLike | None, prefix: str, workers: int | None, scheduler: str | None, wait_for_workers: float):
+def _study_folder(
+    out: PathLike | None, prefix: str, workers: int | None, scheduler: str | None, wait_for_workers: float | None
+):
     """``(folder, executor)`` of a sweep or stability study: ``out`` (checked to be writable),
     or a temporary folder removed afterwards; the executor is shut down at the end."""
     if out is not None:
@@ -259,7 +261,7 @@ def sweep(
     engine: str | None = None,
     workers: int | None = None,
     scheduler: str | None = None,
-    wait_for_workers: float = 10.0,
+    wait_for_workers: float | None = None,
     parquet: bool = False,
     progress: bool | None = None,
 ):
@@ -274,7 +276,7 @@ def sweep(
     folder, removed afterwards. ``workers``: processes (default all cores, 1 = this process).
     ``scheduler``: a Dask scheduler's address (its workers compute instead, docs/studies.md);
     ``wait_for_workers`` [s]: how long it is given to get a worker when it has none
-    (``math.inf``: until one joins).
+    (default 10; ``math.inf``: until one joins).
     """
     from orchestrator.sweep import expand_runs, run_sweep, sweep_frame
 
@@ -297,7 +299,7 @@ def stability(
     engine: str | None = None,
     workers: int | None = None,
     scheduler: str | None = None,
-    wait_for_workers: float = 10.0,
+    wait_for_workers: float | None = None,
     progress: bool | None = None,
 ):
     """Run a stability study (a sweep file with ``[bisect]``, or its loaded ``Sweep``) and return one row per case:

@@ -247,6 +247,9 @@ def cmd_worker(args: argparse.Namespace) -> int:
         if not ready_for(engine, fmus) and marker(run_kind(engine, fmus)).is_file():
             say_on_stderr(f"{run_kind(engine, fmus)}: ready (compiled and built before)")
     if args.warm_only:
+        ignored = [f"{name} {value}" for name, value in (("address", args.address), ("--nworkers", args.nworkers)) if value]
+        if ignored:
+            say_on_stderr(f"note: --warm-only starts no worker: {', '.join(ignored)} not used")
         return EXIT_OK
     if args.address is None:
         raise ScenarioError("maglev worker: the scheduler's address is missing (e.g. tcp://10.0.0.5:8786); or --warm-only")
@@ -415,7 +418,6 @@ def _add_sweep_options(parser: argparse.ArgumentParser, engine_help: str) -> Non
     parser.add_argument(
         "--wait-for-workers",
         type=_seconds_or_forever,
-        default=10.0,
         metavar="SECONDS",
         help="with --scheduler: how long to wait for a worker when there is none (default 10; forever: until one joins)",
     )

@@ -518,3 +518,20 @@ def test_a_wrong_wait_for_workers_is_refused_naming_it(given: str, capsys) -> No
         main(["sweep", "x.toml", "--scheduler", "tcp://127.0.0.1:1", "--wait-for-workers", given])
     err = capsys.readouterr().err
     assert ended.value.code == 2 and f"--wait-for-workers: '{given}'" in err and "seconds >= 0, or forever" in err, err
+
+
+def test_options_that_would_do_nothing_are_refused_naming_them(tmp_path: Path, capsys) -> None:
+    """``--workers`` with ``--scheduler`` (the cluster computes) and ``--wait-for-workers``
+    without it are refused before anything runs; ``maglev worker --warm-only`` says what it
+    does not use."""
+    from orchestrator.cli import main
+
+    (tmp_path / "small.toml").write_text('[grid]\n"run.speed_kmh" = [150.0, 300.0]\n')
+    sweep = ["sweep", str(tmp_path / "small.toml"), "--out", str(tmp_path / "out"), "--quiet"]
+    assert main([*sweep, "--workers", "2", "--scheduler", "tcp://127.0.0.1:1"]) == 2
+    assert "--workers 2 with --scheduler" in capsys.readouterr().err
+    assert main([*sweep, "--wait-for-workers", "30"]) == 2
+    assert "--wait-for-workers 30.0: only with --scheduler" in capsys.readouterr().err
+    assert not list((tmp_path / "out").glob("runs/*"))
+    assert main(["worker", "tcp://127.0.0.1:1", "--nworkers", "3", "--warm-only"]) == 0
+    assert "--warm-only starts no worker: address tcp://127.0.0.1:1, --nworkers 3 not used" in capsys.readouterr().err

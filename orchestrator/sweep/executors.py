@@ -231,17 +231,28 @@ def require_main_guard() -> None:
 
 
 def make_executor(
-    workers: int | None = None, scheduler: str | None = None, wait_for_workers: float = NO_WORKERS_WAIT_S
+    workers: int | None = None, scheduler: str | None = None, wait_for_workers: float | None = None
 ) -> Executor:
     """A process pool of ``workers`` (default: all cores, :class:`WorkerPool`); 1 worker runs
     in this process.
 
     ``scheduler``: the address of a Dask scheduler (e.g. ``tcp://10.0.0.5:8786``); the runs
-    go to its workers instead, and ``workers`` is ignored. ``wait_for_workers`` [s]: how long
-    such a scheduler without workers is given to get one (``math.inf``: until one joins).
+    go to its workers instead. ``wait_for_workers`` [s]: how long such a scheduler without
+    workers is given to get one (default 10 s; ``math.inf``: until one joins). ``workers``
+    with a scheduler, and ``wait_for_workers`` without one, are refused (they would do nothing).
     """
     if scheduler is not None:
-        return DaskExecutor(scheduler, wait_for_workers)
+        if workers is not None:
+            raise ScenarioError(
+                f"--workers {workers!r} with --scheduler: the cluster's workers compute, not local processes; "
+                "allowed: one of the two"
+            )
+        return DaskExecutor(scheduler, NO_WORKERS_WAIT_S if wait_for_workers is None else wait_for_workers)
+    if wait_for_workers is not None:
+        raise ScenarioError(
+            f"--wait-for-workers {wait_for_workers!r}: only with --scheduler (how long a Dask scheduler without workers "
+            "is given to get one); allowed: --scheduler ADDRESS with it, or neither"
+        )
     if workers is None:
         workers = default_workers()
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
